@@ -1,0 +1,198 @@
+"""Fixed-step integrators for the rover: an L-stable IMEX scheme (default) and classic RK4.
+
+Why IMEX (MODEL.md section 8). The wheel-spin equation J_w w' = T(F_x) - R F_x(w) is stiff:
+the tyre alone gives a rate R^2 C_x / (J_w V), 3e3 1/s at 1 m/s and 6e4 1/s at the slip
+regularisation speed, and a local force loop T = K_F (F_des - F_x) multiplies it by
+(K_F + R) / R, to about 6e6 1/s. Explicit RK4 needs dt < 2.8 / rate, i.e. microseconds. All
+the other dynamics (suspension near 10 rad/s, chassis, arm) are slow. The mass matrix is
+block diagonal in (q_b, phi) and each wheel's spin acceleration depends on its own spin rate
+only, so the stiff part is two decoupled scalar equations per stage.
+
+The scheme is ARS(2,2,2) of Ascher, Ruuth & Spiteri (1997): second order, the implicit part
+L-stable and stiffly accurate, so the fast mode is damped in one step instead of chattering.
+Positions, chassis and arm rates are explicit; the two wheel spin rates are implicit, each
+solved by a safeguarded scalar Newton iteration whose bracket comes from |F_x| <= mu F_z.
+Per step: three kinematics evaluations, three 4x4 Cholesky factorisations, four scalar
+solves per wheel.
+
+Gradients of the implicit solve use the implicit function theorem rather than the Newton
+loop: the loop runs on stop-gradient inputs and one differentiable Newton step from its
+converged value carries the exact first derivative, so reverse mode stores nothing of it.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+from . import model
+from .model import State
+
+_GAMMA = 1.0 - 2.0**-0.5
+_DELTA = 1.0 - 1.0 / (2.0 * _GAMMA)
+NEWTON_ITERATIONS = 8
+_COUPLING_SWEEPS = 3
+
+
+def _spin_rate_fn(params, kin, law, command, classic):
+    """Returns g(omega, args) = omega' and the args it closes over (as explicit inputs, so a
+    stop-gradient copy can be taken)."""
+    args = (kin.tread_speed, kin.normal_load, kin.mu, model.radii(params),
+            model.wheel_inertias(params), params.C_x, params.v_eps, law, command)
+
+    def g(omega, a):
+        V, F_z, mu, R, J_w, C_x, v_eps, law_, cmd = a
+        from .tyre import longitudinal_force
+        F = longitudinal_force(V, R * omega, F_z, mu, C_x, v_eps, classic)
+        return (law_.wheel_torques(cmd, F) - R * F) / J_w
+
+    def g_of_force(F, a):
+        V, F_z, mu, R, J_w, C_x, v_eps, law_, cmd = a
+        return (law_.wheel_torques(cmd, F) - R * F) / J_w
+
+    return g, g_of_force, args
+
+
+def solve_spin(params, kin, law, command, base, h, guess, classic=False,
+               iterations=NEWTON_ITERATIONS):
+    """Solve omega = base + h * omega'(omega) per wheel (backward-Euler-like stage).
+
+    omega'(omega) is decreasing in omega (the traction grows with spin and the torque law does
+    not), so the residual is increasing and bracketed by the extreme tractions +-mu F_z.
+    """
+    g, g_of_force, args = _spin_rate_fn(params, kin, law, command, classic)
+    args_sg = jax.lax.stop_gradient(args)
+    base_sg, h_sg = jax.lax.stop_gradient(base), jax.lax.stop_gradient(h)
+    F_lim = args_sg[1] * args_sg[2]
+    lo = base_sg + h_sg * g_of_force(F_lim, args_sg)
+    hi = base_sg + h_sg * g_of_force(-F_lim, args_sg)
+    ones = jnp.ones_like(base_sg)
+
+    def residual(w, a, b, hh):
+        return w - b - hh * g(w, a)
+
+    def body(_, carry):
+        w, lo, hi = carry
+        r, dr = jax.jvp(lambda x: residual(x, args_sg, base_sg, h_sg), (w,), (ones,))
+        lo = jnp.where(r < 0, w, lo)
+        hi = jnp.where(r > 0, w, hi)
+        w_new = w - r / dr
+        inside = (w_new >= lo) & (w_new <= hi)
+        return jnp.where(inside, w_new, 0.5 * (lo + hi)), lo, hi
+
+    w0 = jnp.clip(jax.lax.stop_gradient(guess), lo, hi)
+    w, _, _ = jax.lax.fori_loop(0, iterations, body, (w0, lo, hi))
+    w = jax.lax.stop_gradient(w)
+    # One differentiable Newton step from the solution: exact first derivatives (implicit
+    # function theorem), since the residual vanishes there.
+    r, dr = jax.jvp(lambda x: residual(x, args, base, h), (w,), (ones,))
+    return w - r / jax.lax.stop_gradient(dr)
+
+
+def _forces(params, kin, law, command, omega, classic):
+    F = model.tyre_traction(params, kin, omega, classic)
+    T = law.wheel_torques(command, F)
+    tau_arm = law.arm_torque(command)
+    return F, T, tau_arm
+
+
+def _implicit_stage(params, ref, terrain, law, command, q, qbd_explicit, base, h, guess,
+                    react_guess, classic):
+    """One implicit stage: the spin rates omega = base + h omega'(omega) and the chassis rates
+    qbd = qbd_explicit + h * M^-1 Q_w, solved together, where Q_w is every generalised force
+    that depends on the spin rates: the tyre tractions (through the wheel centres, and as
+    R_i F_xi of motor reaction) and the motors' reaction J_wi omega_i' on the chassis.
+
+    The two are coupled through the tread speed, with contraction factor about
+    h (dF_x/dV) / m, 0.007 at 1 m/s and 0.13 at standstill for dt = 1 ms: three block
+    Gauss-Seidel sweeps, each an exact scalar solve per wheel, converge it.
+    Returns (omega, omega', qbd, kin, Cholesky factor of M, reaction acceleration).
+    """
+    qbd = qbd_explicit + h * react_guess
+    kin = model.kinematics(params, ref, terrain, q, jnp.concatenate([qbd, guess]))
+    Lc = model.cholesky4(model.mass_matrix(params, kin))
+    omega, react = guess, react_guess
+    for _ in range(_COUPLING_SWEEPS):
+        omega = solve_spin(params, kin, law, command, base, h, omega, classic)
+        spin_acc = (omega - base) / h
+        F = model.tyre_traction(params, kin, omega, classic)
+        Q = (model.traction_forces(kin, F)
+             + model.motor_forces(model.radii(params) * F, jnp.zeros_like(F[0]))
+             + model.spin_reaction_force(params, spin_acc))
+        react = model.cho_solve4(Lc, Q)
+        qbd = qbd_explicit + h * react
+        kin = model.with_rates(params, ref, kin, q, qbd)
+    return omega, spin_acc, qbd, kin, Lc, react
+
+
+def _slow_acceleration(params, kin, Lc, tau_arm):
+    """Chassis acceleration from the forces that do not depend on the spin rates: struts,
+    gravity, Coriolis terms and the arm motor."""
+    Q = model.strut_forces(kin) + model.motor_forces(jnp.zeros((2,), kin.pos.dtype), tau_arm)
+    return model.cho_solve4(Lc, Q - model.bias_forces(params, kin))
+
+
+def imex_step(params, ref, terrain, law, command, state: State, dt, classic: bool = False) -> State:
+    """One ARS(2,2,2) step of length dt with the command held.
+
+    Partition: explicit = positions, and the chassis acceleration from struts, gravity,
+    Coriolis terms and the arm motor; implicit = the wheel spin rates and everything that
+    depends on them: the tyre tractions and the motors' reaction on the chassis, written as
+    T_i = J_wi omega_i' + R_i F_xi. Treating the reaction implicitly matters: a force loop's
+    torque far off its equilibrium (6e4 N m for one step from rest with K_F = 200) would
+    otherwise kick the chassis for a whole step, whereas its true impulse is only J_w times
+    the jump in spin rate; and with the tractions implicit a step that starts off the
+    slip equilibrium (after a command change) sees the new tractions, not the old ones.
+    """
+    q, qd = state.q, state.qd
+    qbd_n, w_n = qd[:4], qd[4:]
+    h = _GAMMA * dt
+    tau_arm = law.arm_torque(command)
+
+    # Stage 1: explicit evaluation at the old state.
+    kin1 = model.kinematics(params, ref, terrain, q, qd)
+    Lc1 = model.cholesky4(model.mass_matrix(params, kin1))
+    a1 = _slow_acceleration(params, kin1, Lc1, tau_arm)
+    dq1 = qd
+    # Stage 2.
+    q2 = q + h * dq1
+    zero4 = jnp.zeros_like(qbd_n)
+    w2, g2, qbd2, kin2, Lc2, r2 = _implicit_stage(params, ref, terrain, law, command, q2,
+                                                  qbd_n + h * a1, w_n, h, w_n, zero4, classic)
+    a2 = _slow_acceleration(params, kin2, Lc2, tau_arm)
+    dq2 = jnp.concatenate([qbd2, w2])
+    # Stage 3 = the new state (both tableaus stiffly accurate).
+    q3 = q + dt * (_DELTA * dq1 + (1.0 - _DELTA) * dq2)
+    qbd3_explicit = qbd_n + dt * (_DELTA * a1 + (1.0 - _DELTA) * a2 + (1.0 - _GAMMA) * r2)
+    base3 = w_n + (1.0 - _GAMMA) * dt * g2
+    w3, _, qbd3, _, _, _ = _implicit_stage(params, ref, terrain, law, command, q3,
+                                           qbd3_explicit, base3, h, w2, r2, classic)
+    return State(q3, jnp.concatenate([qbd3, w3]))
+
+
+def rates(params, ref, terrain, law, command, state: State, classic: bool = False):
+    """Full state derivative (q', q'') for explicit schemes and diagnostics."""
+    kin = model.kinematics(params, ref, terrain, state.q, state.qd)
+    omega = state.qd[4:]
+    F, T, tau = _forces(params, kin, law, command, omega, classic)
+    qbdd = model.body_acceleration(params, kin, F, T, tau)
+    wdd = model.wheel_acceleration(params, F, T)
+    return state.qd, jnp.concatenate([qbdd, wdd])
+
+
+def rk4_step(params, ref, terrain, law, command, state: State, dt, classic: bool = False) -> State:
+    """Classic explicit RK4 (a reference for non-stiff cases; unstable for stiff wheel spin)."""
+    f = lambda s: rates(params, ref, terrain, law, command, s, classic)
+    add = lambda s, k, c: State(s.q + c * k[0], s.qd + c * k[1])
+    k1 = f(state)
+    k2 = f(add(state, k1, 0.5 * dt))
+    k3 = f(add(state, k2, 0.5 * dt))
+    k4 = f(add(state, k3, dt))
+    return State(state.q + dt / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0]),
+                 state.qd + dt / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1]))
+
+
+SCHEMES: dict[str, Callable] = {"imex": imex_step, "rk4": rk4_step}
+ORDER = {"imex": 2, "rk4": 4}

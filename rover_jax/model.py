@@ -1,0 +1,257 @@
+"""Planar rover: kinematics, Lagrangian dynamics and power terms (MODEL.md section 3).
+
+Generalised coordinates q = (X, Z, theta, psi, phi_F, phi_R), state = (q, qdot), 12 numbers.
+Every point's position is one function of q_b = (X, Z, theta, psi) (`points`); its Jacobian
+and the velocity-product term of its acceleration come from forward-mode autodiff of that
+one function, so the mass matrix, the Coriolis terms and every generalised force use the
+same kinematics and power balance is exact by construction:
+
+    M_b(q_b) q_b'' + sum_k m_k J_k^T kappa_k + dV_g/dq_b = Q_b                (chassis + arm)
+    J_wi phi_i'' = T_i - R_i F_xi                                               (wheel spin)
+
+with kappa_k = (d/dt J_k) q_b' and Q_b the struts, tyres, motor reactions and arm torque,
+each through the transpose of the Jacobian of the point or joint it acts on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from .params import Params
+from .terrain import Terrain, friction_scale, height
+from .tyre import longitudinal_force
+
+# Fixed-point iterations for the strut length that keeps a wheel on the terrain. The map's
+# contraction factor is |h'(x) tan(a)|, about 1e-3 for realistic slopes and pitch, so three
+# iterations are exact to rounding; a fixed count keeps the kinematics one smooth function.
+_STRUT_ITERATIONS = 3
+# Scale [N] of the smooth max(., 0) on the normal load: gradients stay finite at lift-off and
+# the load is changed by at most eps^2/(4 F_z), 2e-4 N at 1 kN.
+_LIFTOFF_EPS = 1.0
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class State:
+    """q: (6,) (X, Z, theta, psi, phi_F, phi_R) [m, m, rad, rad, rad, rad]; qd: (6,) rates."""
+
+    q: jax.Array
+    qd: jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class StaticRef:
+    """Static equilibrium on flat ground (eq 1-4): CoM height z_s [m], pitch theta0 [rad],
+    arm holding torque [N m]. Z and theta of the state are measured from z_s and theta0."""
+
+    z_s: jax.Array
+    theta0: jax.Array
+    tau_hold: jax.Array
+
+
+def strut_lengths_and_points(params: Params, ref: StaticRef, terrain: Terrain, qb):
+    """Positions of every point as a function of q_b = (X, Z, theta, psi).
+
+    Returns a (10,) vector: chassis CoM (x, z), arm CoM (x, z), front wheel centre (x, z),
+    rear wheel centre (x, z), strut lengths (l_F, l_R).
+    """
+    X, Z, theta, psi = qb[0], qb[1], qb[2], qb[3]
+    a = ref.theta0 + theta
+    z_c = ref.z_s + Z
+    b = a + psi
+    ca, sa = jnp.cos(a), jnp.sin(a)
+    half_arm = 0.5 * params.L
+    out = [X, z_c, X + half_arm * jnp.cos(b), z_c + half_arm * jnp.sin(b)]
+    lengths = []
+    for side, R in ((1.0, params.R_F), (-1.0, params.R_R)):
+        A_x = X + side * 0.5 * params.L0 * ca
+        A_z = z_c + side * 0.5 * params.L0 * sa
+        # Wheel centre W = A - l e2, e2 = (-sin a, cos a); l keeps W_z = h(W_x) + R.
+        l = (A_z - R - height(terrain, A_x)) / ca
+        for _ in range(_STRUT_ITERATIONS):
+            l = (A_z - R - height(terrain, A_x + l * sa)) / ca
+        out += [A_x + l * sa, A_z - l * ca]
+        lengths.append(l)
+    return jnp.stack(out + lengths)
+
+
+def _smooth_positive(x, eps=_LIFTOFF_EPS):
+    return 0.5 * (x + jnp.sqrt(x * x + eps * eps))
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Kinematics:
+    """Everything about a configuration and its rates that does not depend on wheel spin."""
+
+    pos: jax.Array  # (10,) see strut_lengths_and_points
+    vel: jax.Array  # (10,) time derivatives
+    jac: jax.Array  # (10, 4) d pos / d q_b
+    kappa: jax.Array  # (10,) velocity-product accelerations (d/dt J) q_b'
+    strut_force: jax.Array  # (2,) f_i = K_i d_i - C_i l_i' [N], pushes apart
+    compression: jax.Array  # (2,) d_i = l_ni - l_i [m]
+    normal_load: jax.Array  # (2,) F_zi [N] (eq 30, smooth max with 0)
+    tread_speed: jax.Array  # (2,) V_i = W_i,x' [m/s]
+    mu: jax.Array  # (2,) friction coefficient under each wheel
+
+
+def kinematics(params: Params, ref: StaticRef, terrain: Terrain, q, qd) -> Kinematics:
+    qb, qbd = q[:4], qd[:4]
+    f = lambda x: strut_lengths_and_points(params, ref, terrain, x)
+    jac = jax.jacfwd(f)(qb)
+    pos, vel = jax.jvp(f, (qb,), (qbd,))
+    _, kappa = jax.jvp(lambda x: jax.jvp(f, (x,), (qbd,))[1], (qb,), (qbd,))
+    wheel_x = jnp.stack([pos[4], pos[6]])
+    mu = params.mu * friction_scale(terrain, wheel_x)
+    zero2 = jnp.zeros((2,), pos.dtype)
+    kin = Kinematics(pos, vel, jac, kappa, zero2, zero2, zero2, zero2, mu)
+    return with_rates(params, ref, kin, q, qbd)
+
+
+def with_rates(params: Params, ref: StaticRef, kin: Kinematics, q, qbd) -> Kinematics:
+    """The rate-dependent parts of `kin` (velocities, strut forces, normal loads, tread
+    speeds) for new chassis rates qbd at the same configuration; exact, since vel = J qbd.
+    kappa (quadratic in the rates) is left as it was."""
+    vel = kin.jac @ qbd
+    l, ld = kin.pos[8:10], vel[8:10]
+    K = jnp.stack([params.K_F, params.K_R])
+    C = jnp.stack([params.C_F, params.C_R])
+    d = jnp.stack([params.l_nF, params.l_nR]) - l
+    f_strut = K * d - C * ld
+    a = ref.theta0 + q[2]
+    F_z = _smooth_positive(f_strut * jnp.cos(a) + params.m_w * params.g)
+    return dataclasses.replace(kin, vel=vel, strut_force=f_strut, compression=d, normal_load=F_z,
+                               tread_speed=jnp.stack([vel[4], vel[6]]))
+
+
+def radii(params: Params):
+    return jnp.stack([params.R_F, params.R_R])
+
+
+def wheel_inertias(params: Params):
+    return jnp.stack([params.J_wF, params.J_wR])
+
+
+def tyre_traction(params: Params, kin: Kinematics, omega, classic: bool = False):
+    """F_x (2,) [N] for wheel spin rates omega (2,) [rad/s]."""
+    R = radii(params)
+    return longitudinal_force(kin.tread_speed, R * omega, kin.normal_load, kin.mu, params.C_x,
+                              params.v_eps, classic)
+
+
+def _body_masses(params: Params):
+    return jnp.stack([params.m0, params.m_arm, params.m_w, params.m_w])
+
+
+def mass_matrix(params: Params, kin: Kinematics):
+    """(4, 4) mass matrix of q_b = (X, Z, theta, psi), wheel masses included."""
+    m = _body_masses(params)
+    Jp = kin.jac[:8].reshape(4, 2, 4)
+    M = jnp.einsum("k,kia,kib->ab", m, Jp, Jp)
+    e_theta = jnp.array([0.0, 0.0, 1.0, 0.0], dtype=M.dtype)
+    e_arm = jnp.array([0.0, 0.0, 1.0, 1.0], dtype=M.dtype)
+    return M + params.J0 * jnp.outer(e_theta, e_theta) + params.J_arm * jnp.outer(e_arm, e_arm)
+
+
+def bias_forces(params: Params, kin: Kinematics):
+    """(4,) Coriolis/centripetal terms plus gravity: sum_k m_k J_k^T (kappa_k + g e_z)."""
+    m = _body_masses(params)
+    Jp = kin.jac[:8].reshape(4, 2, 4)
+    acc = kin.kappa[:8].reshape(4, 2) + jnp.stack([jnp.zeros_like(params.g), params.g])
+    return jnp.einsum("k,kia,ki->a", m, Jp, acc)
+
+
+def strut_forces(kin: Kinematics):
+    """(4,) generalised force of the two struts (spring and damper) on q_b."""
+    return kin.strut_force @ kin.jac[8:10]
+
+
+def traction_forces(kin: Kinematics, traction):
+    """(4,) generalised force of the tyre tractions on q_b through the wheel centres."""
+    return traction @ kin.jac[jnp.array([4, 6])]
+
+
+def motor_forces(torques, tau_arm):
+    """(4,) reaction of the wheel motors on the chassis pitch and the arm torque on psi."""
+    zero = jnp.zeros_like(tau_arm)
+    return jnp.stack([zero, zero, jnp.sum(torques) + zero, tau_arm])
+
+
+def generalized_forces(params: Params, kin: Kinematics, traction, torques, tau_arm):
+    """(4,) Q_b from struts, tyre tractions, motor reactions and the arm motor."""
+    return strut_forces(kin) + traction_forces(kin, traction) + motor_forces(torques, tau_arm)
+
+
+def cholesky4(M):
+    """Unrolled Cholesky factor (nested lists of scalars) of a symmetric positive definite
+    4x4 matrix: far cheaper than a batched LAPACK call for such tiny matrices."""
+    n = 4
+    Lm = [[None] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(i + 1):
+            s = M[i, j] - sum(Lm[i][k] * Lm[j][k] for k in range(j))
+            Lm[i][j] = jnp.sqrt(s) if i == j else s / Lm[j][j]
+    return Lm
+
+
+def cho_solve4(Lm, b):
+    n = 4
+    y = []
+    for i in range(n):
+        y.append((b[i] - sum(Lm[i][k] * y[k] for k in range(i))) / Lm[i][i])
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum(Lm[k][i] * x[k] for k in range(i + 1, n))) / Lm[i][i]
+    return jnp.stack(x)
+
+
+def solve_spd4(M, b):
+    return cho_solve4(cholesky4(M), b)
+
+
+def spin_reaction_force(params: Params, spin_acceleration):
+    """(4,) generalised force on q_b of the motors' reaction J_wi phi_i'' on the chassis: the
+    part of T_i = J_wi phi_i'' + R_i F_xi that does not pass through the tyre."""
+    J = jnp.sum(wheel_inertias(params) * spin_acceleration)
+    zero = jnp.zeros_like(J)
+    return jnp.stack([zero, zero, J, zero])
+
+
+def body_acceleration(params: Params, kin: Kinematics, traction, torques, tau_arm):
+    """q_b'' (4,) given the tyre tractions (2,), wheel torques (2,) and arm torque."""
+    M = mass_matrix(params, kin)
+    rhs = generalized_forces(params, kin, traction, torques, tau_arm) - bias_forces(params, kin)
+    return solve_spd4(M, rhs)
+
+
+def wheel_acceleration(params: Params, traction, torques):
+    """phi_i'' (2,) = (T_i - R_i F_xi) / J_wi."""
+    return (torques - radii(params) * traction) / wheel_inertias(params)
+
+
+def energy(params: Params, ref: StaticRef, terrain: Terrain, state: State):
+    """Kinetic plus potential energy T + V [J] (gravity and springs)."""
+    kin = kinematics(params, ref, terrain, state.q, state.qd)
+    qbd = state.qd[:4]
+    M = mass_matrix(params, kin)
+    T = 0.5 * qbd @ M @ qbd + 0.5 * jnp.sum(wheel_inertias(params) * state.qd[4:] ** 2)
+    m = _body_masses(params)
+    z = kin.pos[jnp.array([1, 3, 5, 7])]
+    K = jnp.stack([params.K_F, params.K_R])
+    V = params.g * jnp.sum(m * z) + 0.5 * jnp.sum(K * kin.compression**2)
+    return T + V
+
+
+def power_terms(params: Params, kin: Kinematics, state: State, traction, torques, tau_arm):
+    """Instantaneous power [W] of (motors, dampers, tyre slip)."""
+    omega = state.qd[4:]
+    motors = jnp.sum(torques * (omega + state.qd[2])) + tau_arm * state.qd[3]
+    ld = kin.vel[8:10]
+    C = jnp.stack([params.C_F, params.C_R])
+    dampers = -jnp.sum(C * ld**2)
+    slip = jnp.sum(traction * (kin.tread_speed - radii(params) * omega))
+    return motors, dampers, slip

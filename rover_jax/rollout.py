@@ -1,0 +1,125 @@
+"""Rollouts: `lax.scan` over control intervals, each integrated in fixed sub-steps.
+
+One mechanism serves simulate, identify, tune and Monte Carlo. A rollout walks K control
+intervals; interval k starts at t[k], lasts dt[k] (uniform or not, so a log's own sample
+times are hit exactly) and holds one command over `substeps` integrator steps (zero-order
+hold). The command is either the interval's input row (open loop) or the output of a
+`policy` (a controller) evaluated once per interval from the state at its start. Inside the
+steps an actuator law turns the held command into torques at every stage (see
+`actuators.py`). Records (the log's measured channels by default) are taken at the end of
+every `record_every`-th interval.
+
+Reverse mode re-computes each interval from its starting state (`jax.checkpoint`), so the
+memory of a gradient is one state per interval rather than every stage of every step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+from . import model
+from .actuators import OpenLoop
+from .integrators import SCHEMES
+from .model import State, StaticRef
+from .params import Params
+from .statics import static_equilibrium
+from .terrain import Terrain
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Inputs:
+    """Per control interval: start time t (K,) [s], length dt (K,) [s], held input u (K, n)."""
+
+    t: jax.Array
+    dt: jax.Array
+    u: jax.Array
+
+
+def uniform_inputs(u, dt: float, t0: float = 0.0) -> Inputs:
+    """Inputs for K equal intervals of length dt from a (K, n) input array."""
+    u = jnp.asarray(u)
+    K = u.shape[0]
+    dt_arr = jnp.full((K,), dt, dtype=u.dtype)
+    return Inputs(t=t0 + jnp.arange(K, dtype=u.dtype) * dt, dt=dt_arr, u=u)
+
+
+def initial_state(params: Params, v0=0.0, dtype=None) -> State:
+    """The static equilibrium (Z = theta = 0, arm at psi0), rolling forward at speed v0 without
+    slip (v0 = 0: at rest)."""
+    dtype = dtype or params.m0.dtype
+    v0 = jnp.asarray(v0, dtype=dtype)
+    zero = jnp.zeros((), dtype)
+    q = jnp.stack([zero, zero, zero, params.psi0.astype(dtype), zero, zero])
+    qd = jnp.stack([v0, zero, zero, zero, v0 / params.R_F, v0 / params.R_R])
+    return State(q=q, qd=qd)
+
+
+def measurements(params: Params, ref: StaticRef, terrain: Terrain, law, command, state: State,
+                 classic: bool = False) -> dict:
+    """The measured log channels of INTERFACES.md for a state under a held command."""
+    kin = model.kinematics(params, ref, terrain, state.q, state.qd)
+    F = model.tyre_traction(params, kin, state.qd[4:], classic)
+    q, qd = state.q, state.qd
+    return {
+        "x": q[0], "z": q[1], "pitch": q[2], "arm": q[3],
+        "vx": qd[0], "vz": qd[1], "pitch_rate": qd[2], "arm_rate": qd[3],
+        "omega_f": qd[4], "omega_r": qd[5],
+        "susp_f": kin.compression[0], "susp_r": kin.compression[1],
+        "fx_f": F[0], "fx_r": F[1], "fz_f": kin.normal_load[0], "fz_r": kin.normal_load[1],
+        "torque_f": law.wheel_torques(command, F)[0], "torque_r": law.wheel_torques(command, F)[1],
+        "torque_arm": law.arm_torque(command),
+    }
+
+
+def rollout(params: Params, terrain: Terrain, state0: State, inputs: Inputs, *,
+            law=None, policy: Callable | None = None, policy_state=None, substeps: int = 1,
+            scheme: str = "imex", record: Callable | None = measurements,
+            record_every: int = 1, checkpoint: bool = True, classic: bool = False,
+            ref: StaticRef | None = None):
+    """Integrate K control intervals. Returns (final_state, final_policy_state, records).
+
+    policy(params, ref, terrain, state, t, u, policy_state) -> (command, policy_state) is
+    called once per interval; without one the command is the interval's input row u[k].
+    records is a pytree with leading axis K // record_every (None if record is None).
+    """
+    law = OpenLoop() if law is None else law
+    step = SCHEMES[scheme]
+    ref = static_equilibrium(params) if ref is None else ref
+    K = inputs.t.shape[0]
+    if K % record_every:
+        raise ValueError(f"number of intervals {K} is not a multiple of record_every={record_every}")
+
+    def interval(carry, xs):
+        state, pstate = carry
+        t, dt, u = xs
+        if policy is None:
+            command = u
+        else:
+            command, pstate = policy(params, ref, terrain, state, t, u, pstate)
+        h = dt / substeps
+
+        def sub(s, _):
+            return step(params, ref, terrain, law, command, s, h, classic), None
+
+        state, _ = jax.lax.scan(sub, state, None, length=substeps)
+        return (state, pstate), command
+
+    if checkpoint:
+        interval = jax.checkpoint(interval)
+
+    def group(carry, xs):
+        carry, commands = jax.lax.scan(interval, carry, xs)
+        if record is None:
+            return carry, None
+        last = jax.tree_util.tree_map(lambda c: c[-1], commands)
+        return carry, record(params, ref, terrain, law, last, carry[0])
+
+    xs = (inputs.t, inputs.dt, inputs.u)
+    xs = jax.tree_util.tree_map(lambda a: a.reshape((K // record_every, record_every) + a.shape[1:]), xs)
+    (state, pstate), records = jax.lax.scan(group, (state0, policy_state), xs)
+    return state, pstate, records

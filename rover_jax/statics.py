@@ -1,0 +1,50 @@
+"""Static equilibrium on flat ground (paper eq 1-4), solved on the full model.
+
+The equilibrium minimises the potential V(z_c, a) of MODEL.md section 3 with the arm held at
+psi0 and both wheels on the ground: gravity of chassis, arm and wheels plus the two springs,
+whose lengths follow the same strut geometry as the dynamics (l_i = (A_i,z - R_i) / cos a).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .model import StaticRef
+from .params import Params
+
+_NEWTON_ITERATIONS = 12
+
+
+def _potential(params: Params, x):
+    z_c, a = x[0], x[1]
+    b = a + params.psi0
+    V = params.g * (params.m0 * z_c + params.m_arm * (z_c + 0.5 * params.L * jnp.sin(b))
+                    + params.m_w * (params.R_F + params.R_R))
+    for side, K, R, l_n in ((1.0, params.K_F, params.R_F, params.l_nF),
+                            (-1.0, params.K_R, params.R_R, params.l_nR)):
+        l = (z_c + side * 0.5 * params.L0 * jnp.sin(a) - R) / jnp.cos(a)
+        V = V + 0.5 * K * (l_n - l) ** 2
+    return V
+
+
+def static_equilibrium(params: Params) -> StaticRef:
+    """z_s, theta0 and the arm holding torque of the static rover on flat ground.
+
+    Newton on dV = 0 from the unloaded level chassis; V is nearly quadratic, so it converges
+    in a few iterations. Differentiable in every parameter (unrolled fixed iterations).
+    """
+    grad = jax.grad(_potential, argnums=1)
+    hess = jax.hessian(_potential, argnums=1)
+    z0 = 0.5 * (params.R_F + params.l_nF + params.R_R + params.l_nR)
+    x = jnp.stack([z0, jnp.zeros_like(z0)])
+    for _ in range(_NEWTON_ITERATIONS):
+        x = x - jnp.linalg.solve(hess(params, x), grad(params, x))
+    z_s, theta0 = x[0], x[1]
+    tau_hold = params.m_arm * params.g * 0.5 * params.L * jnp.cos(theta0 + params.psi0)
+    return StaticRef(z_s=z_s, theta0=theta0, tau_hold=tau_hold)
+
+
+def unloaded_height(params: Params):
+    """CoM height of the level chassis with both springs at their natural length [m]."""
+    return 0.5 * (params.R_F + params.l_nF + params.R_R + params.l_nR)
