@@ -34,6 +34,7 @@ _GAMMA = 1.0 - 2.0**-0.5
 _DELTA = 1.0 - 1.0 / (2.0 * _GAMMA)
 NEWTON_ITERATIONS = 8
 _COUPLING_SWEEPS = 3
+_SWEEP_ITERATIONS = 3
 
 
 def _spin_rate_fn(params, kin, law, command, classic):
@@ -114,8 +115,11 @@ def _implicit_stage(params, ref, terrain, law, command, q, qbd_explicit, base, h
     kin = model.kinematics(params, ref, terrain, q, jnp.concatenate([qbd, guess]))
     Lc = model.cholesky4(model.mass_matrix(params, kin))
     omega, react = guess, react_guess
-    for _ in range(_COUPLING_SWEEPS):
-        omega = solve_spin(params, kin, law, command, base, h, omega, classic)
+    for sweep in range(_COUPLING_SWEEPS):
+        # Later sweeps start next to the solution (the coupling moves it by ~1%), so Newton
+        # needs only a couple of iterations there.
+        iterations = NEWTON_ITERATIONS if sweep == 0 else _SWEEP_ITERATIONS
+        omega = solve_spin(params, kin, law, command, base, h, omega, classic, iterations)
         spin_acc = (omega - base) / h
         F = model.tyre_traction(params, kin, omega, classic)
         Q = (model.traction_forces(kin, F)

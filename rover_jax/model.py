@@ -21,12 +21,12 @@ import jax
 import jax.numpy as jnp
 
 from .params import Params
-from .terrain import Terrain, friction_scale, height
+from .terrain import Terrain, friction_scale, height, height_taylor
 from .tyre import longitudinal_force
 
-# Fixed-point iterations for the strut length that keeps a wheel on the terrain. The map's
-# contraction factor is |h'(x) tan(a)|, about 1e-3 for realistic slopes and pitch, so three
-# iterations are exact to rounding; a fixed count keeps the kinematics one smooth function.
+# Fixed-point iterations for the strut length that keeps a wheel on the (locally quadratic)
+# terrain. The map's contraction factor is |h'(x) tan(a)|, about 1e-3 for realistic slopes
+# and pitch, so three iterations are exact to rounding.
 _STRUT_ITERATIONS = 3
 # Scale [N] of the smooth max(., 0) on the normal load: gradients stay finite at lift-off and
 # the load is changed by at most eps^2/(4 F_z), 2e-4 N at 1 kN.
@@ -53,30 +53,63 @@ class StaticRef:
     tau_hold: jax.Array
 
 
-def strut_lengths_and_points(params: Params, ref: StaticRef, terrain: Terrain, qb):
+def _attach_points(params: Params, ref: StaticRef, qb):
+    X, Z, theta = qb[0], qb[1], qb[2]
+    a = ref.theta0 + theta
+    z_c = ref.z_s + Z
+    half = 0.5 * params.L0
+    A_x = X + jnp.stack([half, -half]) * jnp.cos(a)
+    A_z = z_c + jnp.stack([half, -half]) * jnp.sin(a)
+    return A_x, A_z, a
+
+
+def local_terrain(params: Params, ref: StaticRef, terrain: Terrain, qb):
+    """Taylor coefficients (x_c, h, h', h'') of the terrain near each wheel's contact, (2,) each.
+
+    The contact abscissa x_c is found on the primal values only (it is an expansion point,
+    not a model quantity); the kinematics then use the quadratic about it, which has the
+    terrain's exact value, slope and curvature there, so positions, Jacobians and the
+    velocity-product terms are exact while the grid is read twice per wheel instead of once
+    for every fixed-point iteration of every derivative pass.
+    """
+    A_x, A_z, a = _attach_points(params, ref, jax.lax.stop_gradient(qb))
+    A_x, A_z, a = jax.lax.stop_gradient((A_x, A_z, a))
+    R = jax.lax.stop_gradient(radii(params))
+    h_at = jax.vmap(lambda x: height(terrain, x))(A_x)
+    l0 = (A_z - R - h_at) / jnp.cos(a)
+    x_c = jax.lax.stop_gradient(A_x + l0 * jnp.sin(a))
+    h, h1, h2 = jax.vmap(lambda x: height_taylor(terrain, x))(x_c)
+    return x_c, h, h1, h2
+
+
+def strut_lengths_and_points(params: Params, ref: StaticRef, local, qb):
     """Positions of every point as a function of q_b = (X, Z, theta, psi).
 
+    local: the terrain's Taylor coefficients near each contact (`local_terrain`).
     Returns a (10,) vector: chassis CoM (x, z), arm CoM (x, z), front wheel centre (x, z),
     rear wheel centre (x, z), strut lengths (l_F, l_R).
     """
     X, Z, theta, psi = qb[0], qb[1], qb[2], qb[3]
-    a = ref.theta0 + theta
+    A_x, A_z, a = _attach_points(params, ref, qb)
     z_c = ref.z_s + Z
     b = a + psi
     ca, sa = jnp.cos(a), jnp.sin(a)
     half_arm = 0.5 * params.L
-    out = [X, z_c, X + half_arm * jnp.cos(b), z_c + half_arm * jnp.sin(b)]
-    lengths = []
-    for side, R in ((1.0, params.R_F), (-1.0, params.R_R)):
-        A_x = X + side * 0.5 * params.L0 * ca
-        A_z = z_c + side * 0.5 * params.L0 * sa
-        # Wheel centre W = A - l e2, e2 = (-sin a, cos a); l keeps W_z = h(W_x) + R.
-        l = (A_z - R - height(terrain, A_x)) / ca
-        for _ in range(_STRUT_ITERATIONS):
-            l = (A_z - R - height(terrain, A_x + l * sa)) / ca
-        out += [A_x + l * sa, A_z - l * ca]
-        lengths.append(l)
-    return jnp.stack(out + lengths)
+    x_c, h0, h1, h2 = local
+
+    def h(x):
+        dx = x - x_c
+        return h0 + h1 * dx + 0.5 * h2 * dx * dx
+
+    R = radii(params)
+    # Wheel centre W = A - l e2, e2 = (-sin a, cos a); l keeps W_z = h(W_x) + R.
+    l = (A_z - R - h(A_x)) / ca
+    for _ in range(_STRUT_ITERATIONS):
+        l = (A_z - R - h(A_x + l * sa)) / ca
+    W_x = A_x + l * sa
+    W_z = A_z - l * ca
+    return jnp.stack([X, z_c, X + half_arm * jnp.cos(b), z_c + half_arm * jnp.sin(b),
+                      W_x[0], W_z[0], W_x[1], W_z[1], l[0], l[1]])
 
 
 def _smooth_positive(x, eps=_LIFTOFF_EPS):
@@ -101,14 +134,14 @@ class Kinematics:
 
 def kinematics(params: Params, ref: StaticRef, terrain: Terrain, q, qd) -> Kinematics:
     qb, qbd = q[:4], qd[:4]
-    f = lambda x: strut_lengths_and_points(params, ref, terrain, x)
+    local = local_terrain(params, ref, terrain, qb)
+    f = lambda x: strut_lengths_and_points(params, ref, local, x)
     jac = jax.jacfwd(f)(qb)
-    pos, vel = jax.jvp(f, (qb,), (qbd,))
-    _, kappa = jax.jvp(lambda x: jax.jvp(f, (x,), (qbd,))[1], (qb,), (qbd,))
+    (pos, _), (_, kappa) = jax.jvp(lambda x: jax.jvp(f, (x,), (qbd,)), (qb,), (qbd,))
     wheel_x = jnp.stack([pos[4], pos[6]])
     mu = params.mu * friction_scale(terrain, wheel_x)
     zero2 = jnp.zeros((2,), pos.dtype)
-    kin = Kinematics(pos, vel, jac, kappa, zero2, zero2, zero2, zero2, mu)
+    kin = Kinematics(pos, pos, jac, kappa, zero2, zero2, zero2, zero2, mu)
     return with_rates(params, ref, kin, q, qbd)
 
 

@@ -140,6 +140,31 @@ def height(terrain: Terrain, x) -> jax.Array:
     )
 
 
+def height_taylor(terrain: Terrain, x):
+    """(h, h', h'') of the same cubic as `height` at scalar x, from one gather of the four
+    neighbouring heights: what the rover kinematics needs to place a wheel and differentiate
+    its position twice without re-reading the grid."""
+    h = terrain.heights
+    n = h.shape[-1]
+    i, t = _cell(terrain, x)
+    im1 = jnp.clip(i - 1, 0, n - 1)
+    ip2 = jnp.clip(i + 2, 0, n - 1)
+    h0, h1 = h[i], h[i + 1]
+    m0 = jnp.where(i > 0, 0.5 * (h1 - h[im1]), 0.0)
+    m1 = jnp.where(i + 1 < n - 1, 0.5 * (h[ip2] - h0), 0.0)
+    t2 = t * t
+    t3 = t2 * t
+    value = ((2 * t3 - 3 * t2 + 1) * h0 + (t3 - 2 * t2 + t) * m0 + (-2 * t3 + 3 * t2) * h1
+             + (t3 - t2) * m1)
+    d1 = (6 * t2 - 6 * t) * h0 + (3 * t2 - 4 * t + 1) * m0 + (-6 * t2 + 6 * t) * h1 + (3 * t2 - 2 * t) * m1
+    d2 = (12 * t - 6) * h0 + (6 * t - 4) * m0 + (-12 * t + 6) * h1 + (6 * t - 2) * m1
+    # Outside the grid the profile is the constant edge height.
+    x_end = terrain.x0 + (n - 1) * terrain.dx
+    inside = (x >= terrain.x0) & (x <= x_end)
+    return (value, jnp.where(inside, d1 / terrain.dx, 0.0),
+            jnp.where(inside, d2 / terrain.dx**2, 0.0))
+
+
 def slope(terrain: Terrain, x) -> jax.Array:
     """dh/dx [1] at scalar x, by autodiff of `height`."""
     return jax.grad(height, argnums=1)(terrain, x)
