@@ -114,11 +114,9 @@ def _implicit_stage(params, ref, terrain, law, command, q, qbd_explicit, base, h
     qbd = qbd_explicit + h * react_guess
     kin = model.kinematics(params, ref, terrain, q, jnp.concatenate([qbd, guess]))
     Lc = model.cholesky4(model.mass_matrix(params, kin))
-    omega, react = guess, react_guess
-    for sweep in range(_COUPLING_SWEEPS):
-        # Later sweeps start next to the solution (the coupling moves it by ~1%), so Newton
-        # needs only a couple of iterations there.
-        iterations = NEWTON_ITERATIONS if sweep == 0 else _SWEEP_ITERATIONS
+
+    def sweep(carry, iterations):
+        omega, _, _, kin = carry
         omega = solve_spin(params, kin, law, command, base, h, omega, classic, iterations)
         spin_acc = (omega - base) / h
         F = model.tyre_traction(params, kin, omega, classic)
@@ -126,9 +124,16 @@ def _implicit_stage(params, ref, terrain, law, command, q, qbd_explicit, base, h
              + model.motor_forces(model.radii(params) * F, jnp.zeros_like(F[0]))
              + model.spin_reaction_force(params, spin_acc))
         react = model.cho_solve4(Lc, Q)
-        qbd = qbd_explicit + h * react
-        kin = model.with_rates(params, ref, kin, q, qbd)
-    return omega, spin_acc, qbd, kin, Lc, react
+        kin = model.with_rates(params, ref, kin, q, qbd_explicit + h * react)
+        return omega, spin_acc, react, kin
+
+    # The first sweep gets the full Newton budget; later ones start next to the solution
+    # (the coupling moves it by ~1%) and need a few iterations each.
+    carry = sweep((guess, jnp.zeros_like(guess), react_guess, kin), NEWTON_ITERATIONS)
+    carry = jax.lax.fori_loop(0, _COUPLING_SWEEPS - 1,
+                              lambda k, c: sweep(c, _SWEEP_ITERATIONS), carry)
+    omega, spin_acc, react, kin = carry
+    return omega, spin_acc, qbd_explicit + h * react, kin, Lc, react
 
 
 def _slow_acceleration(params, kin, Lc, tau_arm):

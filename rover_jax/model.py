@@ -26,8 +26,9 @@ from .tyre import longitudinal_force
 
 # Fixed-point iterations for the strut length that keeps a wheel on the (locally quadratic)
 # terrain. The map's contraction factor is |h'(x) tan(a)|, about 1e-3 for realistic slopes
-# and pitch, so three iterations are exact to rounding.
-_STRUT_ITERATIONS = 3
+# and pitch (0.03 on a steep sine at 0.1 rad pitch), so six iterations are exact to
+# rounding, and Jacobians from the implicit function theorem match the positions.
+_STRUT_ITERATIONS = 6
 # Scale [N] of the smooth max(., 0) on the normal load: gradients stay finite at lift-off and
 # the load is changed by at most eps^2/(4 F_z), 2e-4 N at 1 kN.
 _LIFTOFF_EPS = 1.0
@@ -132,17 +133,90 @@ class Kinematics:
     mu: jax.Array  # (2,) friction coefficient under each wheel
 
 
-def kinematics(params: Params, ref: StaticRef, terrain: Terrain, q, qd) -> Kinematics:
+def kinematics_autodiff(params: Params, ref: StaticRef, terrain: Terrain, q, qd) -> Kinematics:
+    """Reference kinematics: Jacobian and velocity-product terms by forward-mode autodiff of
+    `strut_lengths_and_points`. `kinematics` (hand-derived, much smaller to compile) must
+    equal it; a test checks."""
     qb, qbd = q[:4], qd[:4]
     local = local_terrain(params, ref, terrain, qb)
     f = lambda x: strut_lengths_and_points(params, ref, local, x)
     jac = jax.jacfwd(f)(qb)
     (pos, _), (_, kappa) = jax.jvp(lambda x: jax.jvp(f, (x,), (qbd,)), (qb,), (qbd,))
+    return _finish(params, ref, terrain, q, qbd, pos, jac, kappa)
+
+
+def _finish(params, ref, terrain, q, qbd, pos, jac, kappa) -> Kinematics:
     wheel_x = jnp.stack([pos[4], pos[6]])
     mu = params.mu * friction_scale(terrain, wheel_x)
     zero2 = jnp.zeros((2,), pos.dtype)
     kin = Kinematics(pos, pos, jac, kappa, zero2, zero2, zero2, zero2, mu)
     return with_rates(params, ref, kin, q, qbd)
+
+
+def kinematics(params: Params, ref: StaticRef, terrain: Terrain, q, qd) -> Kinematics:
+    """Positions, Jacobians and velocity-product accelerations of all points, hand-derived.
+
+    Wheel i: attach point A, wheel centre W = A - l e2 with the constraint
+    Phi = W_z - h(W_x) - R = 0. Differentiating Phi once and twice (D = cos a + h' sin a):
+        l'     = [A_z' - h' A_x' + l theta' (sin a - h' cos a)] / D
+        kappa_l = [kappa_Az - h' kappa_Ax + 2 l' theta' (sin a - h' cos a) - h'' W_x'^2] / D
+                  + l theta'^2
+    where kappa is the part of the acceleration with q'' = 0.
+    """
+    qb, qbd = q[:4], qd[:4]
+    X, Z, theta, psi = qb[0], qb[1], qb[2], qb[3]
+    Xd, Zd, thd, psid = qbd[0], qbd[1], qbd[2], qbd[3]
+    x_c, h0, h1c, h2 = local_terrain(params, ref, terrain, qb)
+    a = ref.theta0 + theta
+    ca, sa = jnp.cos(a), jnp.sin(a)
+    z_c = ref.z_s + Z
+    b = a + psi
+    cb, sb = jnp.cos(b), jnp.sin(b)
+    bd = thd + psid
+    half_arm = 0.5 * params.L
+    one, zero = jnp.ones_like(X), jnp.zeros_like(X)
+
+    side = jnp.stack([one, -one])
+    c = 0.5 * params.L0 * side  # signed half wheelbase (2,)
+    R = radii(params)
+    A_x = X + c * ca
+    A_z = z_c + c * sa
+    # Strut length on the local quadratic terrain (same iteration as the reference).
+    hq = lambda x: h0 + h1c * (x - x_c) + 0.5 * h2 * (x - x_c) ** 2
+    l = (A_z - R - hq(A_x)) / ca
+    for _ in range(_STRUT_ITERATIONS):
+        l = (A_z - R - hq(A_x + l * sa)) / ca
+    W_x = A_x + l * sa
+    W_z = A_z - l * ca
+    h1 = h1c + h2 * (W_x - x_c)
+    D = ca + h1 * sa
+    # Jacobians (rows over q_b = X, Z, theta, psi), per wheel (2, 4).
+    e_th = jnp.stack([zero, zero, one, zero])
+    J_Ax = jnp.stack([jnp.ones_like(c), jnp.zeros_like(c), -c * sa, jnp.zeros_like(c)], -1)
+    J_Az = jnp.stack([jnp.zeros_like(c), jnp.ones_like(c), c * ca, jnp.zeros_like(c)], -1)
+    J_l = (J_Az - h1[:, None] * J_Ax + (l * (sa - h1 * ca))[:, None] * e_th) / D[:, None]
+    J_Wx = J_Ax + sa * J_l + (l * ca)[:, None] * e_th
+    J_Wz = J_Az - ca * J_l + (l * sa)[:, None] * e_th
+    # Rates and velocity-product accelerations.
+    Ad_x, Ad_z = Xd - c * sa * thd, Zd + c * ca * thd
+    k_Ax, k_Az = -c * ca * thd**2, -c * sa * thd**2
+    ld = J_l @ qbd
+    Wd_x = J_Wx @ qbd
+    k_l = ((k_Az - h1 * k_Ax + 2 * ld * thd * (sa - h1 * ca) - h2 * Wd_x**2) / D
+           + l * thd**2)
+    k_Wx = k_Ax + k_l * sa + 2 * ld * ca * thd - l * sa * thd**2
+    k_Wz = k_Az - k_l * ca + 2 * ld * sa * thd + l * ca * thd**2
+    del Ad_x, Ad_z
+
+    J_C = jnp.stack([jnp.stack([one, zero, zero, zero]), jnp.stack([zero, one, zero, zero])])
+    J_P = jnp.stack([jnp.stack([one, zero, -half_arm * sb, -half_arm * sb]),
+                     jnp.stack([zero, one, half_arm * cb, half_arm * cb])])
+    jac = jnp.concatenate([J_C, J_P, jnp.stack([J_Wx[0], J_Wz[0], J_Wx[1], J_Wz[1]]), J_l])
+    pos = jnp.stack([X, z_c, X + half_arm * cb, z_c + half_arm * sb,
+                     W_x[0], W_z[0], W_x[1], W_z[1], l[0], l[1]])
+    kappa = jnp.stack([zero, zero, -half_arm * cb * bd**2, -half_arm * sb * bd**2,
+                       k_Wx[0], k_Wz[0], k_Wx[1], k_Wz[1], k_l[0], k_l[1]])
+    return _finish(params, ref, terrain, q, qbd, pos, jac, kappa)
 
 
 def with_rates(params: Params, ref: StaticRef, kin: Kinematics, q, qbd) -> Kinematics:

@@ -1,0 +1,231 @@
+"""Fit parameters to logs: the orchestration behind `rover-jax identify`.
+
+1. Cut every log into multiple-shooting segments whose initial states are unknowns too,
+   first guessed from the measurements (so a poor parameter guess cannot make a long
+   rollout diverge: each segment lasts a couple of seconds).
+2. Weight each channel by its noise level: given in the log metadata (`noise_std`), or
+   estimated from the residuals (fit with a rough level, set the level to the residual RMS
+   per channel, fit again from there).
+3. Minimise with Levenberg-Marquardt on the autodiff Jacobian (default) or Adam + L-BFGS.
+4. Hold out the last part of each log (`holdout`): after the fit, only the held-out
+   segments' states are fitted with the parameters fixed, and their RMS is the
+   validation error.
+5. Gauss-Newton covariance, intervals and identifiability at the optimum.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Callable
+
+import numpy as np
+
+from rover_jax import params as params_mod
+from rover_jax.logs import Log
+from rover_jax.params import ParameterError
+
+from .data import build_segments, terrain_for_log
+from .problem import Problem
+from .solvers import SolveResult, levenberg_marquardt, optax_then_lbfgs
+from .uncertainty import Uncertainty, gauss_newton_uncertainty
+
+DEFAULT_FIT = ("K_F", "K_R", "C_F", "C_R", "C_x", "mu")
+# Rough noise level, as a fraction of a channel's spread, for the first pass when the log
+# does not say; the second pass replaces it by the residual RMS.
+_ROUGH_NOISE_FRACTION = 0.02
+
+
+@dataclasses.dataclass
+class FitResult:
+    names: tuple[str, ...]
+    values: np.ndarray
+    start: np.ndarray
+    uncertainty: Uncertainty
+    rms: dict  # per channel, training data [SI]
+    validation_rms: dict  # per channel, held-out data (empty without a holdout)
+    sigma: dict  # noise level used per channel
+    noise_known: bool
+    converged: bool
+    iterations: int
+    seconds: float
+    history: list
+    problem: Problem
+    x: np.ndarray
+    train_rows: np.ndarray
+    validation_segments: np.ndarray
+    method: str
+
+    def as_json(self) -> dict:
+        u = self.uncertainty
+        out = {"parameters": {}, "rms": {k: float(v) for k, v in self.rms.items()},
+               "converged": bool(self.converged), "iterations": int(self.iterations)}
+        for i, n in enumerate(self.names):
+            finite = bool(np.isfinite(u.std[i]))
+            out["parameters"][n] = {
+                "value": float(self.values[i]),
+                "std": float(u.std[i]) if finite else None,
+                "ci95": [float(u.ci95[i, 0]), float(u.ci95[i, 1])] if finite else [None, None],
+                "identifiable": bool(u.identifiable[i]),
+                "start": float(self.start[i]),
+            }
+        out["validation_rms"] = {k: float(v) for k, v in self.validation_rms.items()}
+        out["noise_std"] = {k: float(v) for k, v in self.sigma.items()}
+        out["noise_known"] = bool(self.noise_known)
+        out["correlation"] = {"names": list(self.names),
+                              "matrix": np.nan_to_num(u.correlation).round(6).tolist()}
+        out["identifiability"] = {"singular_values": u.singular_values.tolist(),
+                                  "statements": u.statements}
+        out["method"] = self.method
+        out["seconds"] = float(self.seconds)
+        return out
+
+
+def _check_names(names):
+    for n in names:
+        if n not in params_mod.PARAM_NAMES:
+            raise ParameterError(f"unknown parameter '{n}' in --fit "
+                                 f"(known: {', '.join(params_mod.PARAM_NAMES)})")
+    if len(set(names)) != len(names):
+        raise ParameterError("--fit lists a parameter twice")
+
+
+def _noise_from_meta(logs, channels):
+    """Per-channel noise std if every log states it for every channel, else None."""
+    sig = {}
+    for c in channels:
+        vals = []
+        for lg in logs:
+            ns = lg.meta.get("noise_std") or {}
+            if c in lg.columns:
+                if c not in ns or not float(ns[c]) > 0:
+                    return None
+                vals.append(float(ns[c]))
+        sig[c] = float(np.max(vals))
+    return sig
+
+
+def fit_logs(logs: list[Log], fit: tuple[str, ...] = DEFAULT_FIT, preset: str = "paper",
+             overrides: dict | None = None, init: dict | None = None, terrain: str = "flat",
+             dt: float = 1e-3, segment_seconds: float = 2.0, method: str = "lm",
+             max_iter: int = 40, holdout: float = 0.0, noise: dict | None = None,
+             scheme: str = "imex", progress: Callable | None = None) -> FitResult:
+    """Fit `fit` parameters to `logs`; every other parameter stays at preset + overrides."""
+    t_start = time.perf_counter()
+    fit = tuple(fit)
+    _check_names(fit)
+    base = params_mod.preset(preset, overrides)
+    if init:
+        _check_names(tuple(init))
+        values = {**params_mod.to_dict(base), **{k: float(v) for k, v in init.items()}}
+        params_mod.validate(values)
+        base = params_mod.from_dict(values)
+    terrains = [terrain_for_log(lg, terrain) for lg in logs]
+    R = (float(base.R_F), float(base.R_R))
+    seg = build_segments(logs, terrains, segment_seconds, R, float(base.psi0))
+    log_dt = float(np.median(np.concatenate([np.diff(lg.t) for lg in logs])))
+    substeps = max(1, int(round(log_dt / dt)))
+    channels = seg.channels
+
+    # Train / validation split: the last `holdout` fraction of each log's segments.
+    S = len(seg.log_index)
+    validation = np.zeros(S, bool)
+    if holdout > 0:
+        for li in range(len(logs)):
+            idx = np.nonzero(seg.log_index == li)[0]
+            n_val = int(round(holdout * len(idx)))
+            if 0 < n_val < len(idx):
+                validation[idx[-n_val:]] = True
+    # A continuity link counts only within the training or within the validation part.
+    seg.next_segment = np.where(
+        (seg.next_segment >= 0) & (validation == validation[np.maximum(seg.next_segment, 0)]),
+        seg.next_segment, -1)
+
+    sigma_meta = _noise_from_meta(logs, channels) if noise is None else noise
+    noise_known = sigma_meta is not None
+    if noise_known:
+        sigma = np.array([sigma_meta[c] for c in channels])
+    else:
+        spread = np.array([np.std(np.concatenate([lg.columns[c] for lg in logs if c in lg.columns]))
+                           for c in channels])
+        sigma = np.maximum(_ROUGH_NOISE_FRACTION * spread, 1e-9)
+
+    problem = Problem(seg, base, fit, sigma, substeps, scheme)
+    P = problem.P
+    x0 = np.concatenate([np.zeros(P), seg.state_guess.ravel()])
+    rows_per_seg = seg.mask[0].size
+    n_data = S * rows_per_seg
+    seg_of_row = np.repeat(np.arange(S), rows_per_seg)
+    cont_seg = np.repeat(problem.valid_next, 10)
+    train_rows = np.concatenate([np.nonzero(~validation[seg_of_row])[0],
+                                 n_data + np.nonzero(~validation[cont_seg])[0]])
+    val_rows = np.concatenate([np.nonzero(validation[seg_of_row])[0],
+                               n_data + np.nonzero(validation[cont_seg])[0]])
+    state_cols = P + np.arange(10 * S).reshape(S, 10)
+    free_train = np.concatenate([np.arange(P), state_cols[~validation].ravel()])
+
+    def rj(x):
+        return problem.residual_and_jacobian(x[:P], x[P:].reshape(S, 10))
+
+    def res(x):
+        return problem.residual(x[:P], x[P:].reshape(S, 10))
+
+    def solve(x_init, free, rows, iters):
+        if method == "lm":
+            return levenberg_marquardt(rj, res, x_init, free, rows, max_iter=iters,
+                                       progress=progress)
+        if method == "lbfgs":
+            loss = problem.loss_function(rows)
+            out = optax_then_lbfgs(loss, x_init, free, progress=progress)
+            r, J = rj(out.x)
+            out.residual, out.jacobian = r[rows], J[rows][:, free]
+            return out
+        raise ParameterError(f"unknown method '{method}' (known: lm, lbfgs)")
+
+    result = solve(x0, free_train, train_rows, max_iter)
+    iterations = result.iterations
+    history = list(result.history)
+    if not noise_known:
+        # Second pass: noise levels from the residual RMS of each channel.
+        pred, _ = problem.predictions(result.x[:P], result.x[P:].reshape(S, 10))
+        m = seg.mask & ~validation[:, None, None]
+        err = (pred - seg.y)
+        rms = np.sqrt(np.array([np.sum((err[..., k] ** 2)[m[..., k]]) / max(m[..., k].sum(), 1)
+                                for k in range(len(channels))]))
+        problem.sigma = np.maximum(rms, 1e-12)
+        sigma = problem.sigma
+        result = solve(result.x, free_train, train_rows, max_iter)
+        iterations += result.iterations
+        history += result.history
+    x = result.x
+    unc = gauss_newton_uncertainty(result.jacobian, result.residual, P, fit,
+                                   problem.values(x[:P]), noise_known)
+
+    pred, _ = problem.predictions(x[:P], x[P:].reshape(S, 10))
+    validation_rms = {}
+    if validation.any():
+        free_val = state_cols[validation].ravel()
+        vres = levenberg_marquardt(rj, res, x, free_val, val_rows, max_iter=15)
+        x_val = vres.x
+        pred_val, _ = problem.predictions(x_val[:P], x_val[P:].reshape(S, 10))
+        m = seg.mask & validation[:, None, None]
+        validation_rms = _rms(pred_val, seg.y, m, channels)
+        x = np.where(np.isin(np.arange(len(x)), free_val), x_val, x)
+        pred = pred_val
+    rms = _rms(pred, seg.y, seg.mask & ~validation[:, None, None], channels)
+    return FitResult(names=fit, values=problem.values(x[:P]),
+                     start=problem.ref_values, uncertainty=unc, rms=rms,
+                     validation_rms=validation_rms, sigma=dict(zip(channels, map(float, sigma))),
+                     noise_known=noise_known, converged=result.converged, iterations=iterations,
+                     seconds=time.perf_counter() - t_start, history=history, problem=problem,
+                     x=x, train_rows=train_rows, validation_segments=np.nonzero(validation)[0],
+                     method=method)
+
+
+def _rms(pred, y, mask, channels):
+    out = {}
+    for k, c in enumerate(channels):
+        m = mask[..., k]
+        if m.any():
+            out[c] = float(np.sqrt(np.mean((pred[..., k] - y[..., k])[m] ** 2)))
+    return out

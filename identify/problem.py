@@ -1,0 +1,169 @@
+"""The identification problem in JAX: weighted residuals of all segments and their Jacobian.
+
+Unknowns: theta = log(p / p_ref) for every fitted parameter (positivity by construction;
+the model never sees a negative stiffness) and the 10 initial states of every segment.
+Residuals: (model - measurement) / sigma for every counted sample and channel, and the
+continuity mismatch (next segment's start - this segment's end) / CONTINUITY_SCALE.
+
+The Jacobian comes from forward-mode autodiff in one vmapped `jvp`: one tangent per fitted
+parameter, and ten for the segment states. Segments are independent rollouts, so a tangent
+that moves state component i of *every* segment at once yields the columns of all S
+segments for that component (a colouring of the block-diagonal structure): P + 10 tangent
+rollouts give the whole (P + 10 S)-column Jacobian.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rover_jax import terrain as terrain_mod
+from rover_jax.actuators import OpenLoop
+from rover_jax.model import State
+from rover_jax.params import Params
+from rover_jax.rollout import Inputs, measurements, rollout
+from rover_jax.statics import static_equilibrium
+
+from .data import CONTINUITY_SCALE, Segments
+
+
+def _state_from_vector(v) -> State:
+    zero = jnp.zeros_like(v[0])
+    q = jnp.stack([v[0], v[1], v[2], v[3], zero, zero])
+    return State(q=q, qd=v[4:10])
+
+
+def _vector_from_state(s: State):
+    return jnp.concatenate([s.q[:4], s.qd])
+
+
+class Problem:
+    """Residuals and Jacobian of a multiple-shooting fit over stacked segments."""
+
+    def __init__(self, segments: Segments, base: Params, fit_names: tuple[str, ...],
+                 sigma: np.ndarray, substeps: int, scheme: str = "imex",
+                 continuity_weight: float = 1.0):
+        self.seg = segments
+        self.base = base
+        self.names = tuple(fit_names)
+        self.ref_values = np.array([float(getattr(base, n)) for n in self.names])
+        self.substeps = int(substeps)
+        self.scheme = scheme
+        self.sigma = np.asarray(sigma, dtype=float)
+        self.continuity_weight = continuity_weight
+        S = segments.t.shape[0]
+        self.S = S
+        self.P = len(self.names)
+        self.valid_next = np.nonzero(segments.next_segment >= 0)[0]
+        self.next_index = segments.next_segment[self.valid_next]
+        terrains = terrain_mod.stack_terrains(segments.terrains)
+        self._terrains = jax.tree_util.tree_map(lambda a: a[segments.terrain_index], terrains)
+        self._inputs = Inputs(t=jnp.asarray(segments.t), dt=jnp.asarray(segments.dt),
+                              u=jnp.asarray(segments.u))
+        self._outputs = jax.jit(self._segment_outputs)
+        self._jvps = jax.jit(self._tangent_outputs)
+
+    # -- parameters ------------------------------------------------------------------------
+    def params(self, theta) -> Params:
+        values = {n: jnp.asarray(r) * jnp.exp(theta[i]) for i, (n, r)
+                  in enumerate(zip(self.names, self.ref_values))}
+        return self.base.replace(**values)
+
+    def values(self, theta) -> np.ndarray:
+        return self.ref_values * np.exp(np.asarray(theta))
+
+    def theta_of(self, values) -> np.ndarray:
+        return np.log(np.asarray(values, dtype=float) / self.ref_values)
+
+    # -- model outputs ---------------------------------------------------------------------
+    def _segment_outputs(self, theta, states):
+        params = self.params(theta)
+        ref = static_equilibrium(params)
+        channels = self.seg.channels
+        law = OpenLoop()
+
+        def one(terrain, inputs, x0):
+            s0 = _state_from_vector(x0)
+            first = measurements(params, ref, terrain, law, inputs.u[0], s0)
+            end, _, rec = rollout(params, terrain, s0, inputs, law=law,
+                                  substeps=self.substeps, scheme=self.scheme, ref=ref)
+            pred = jnp.stack([jnp.concatenate([first[c][None], rec[c]]) for c in channels], -1)
+            return pred, _vector_from_state(end)
+
+        return jax.vmap(one)(self._terrains, self._inputs, states)
+
+    def _tangent_outputs(self, theta, states):
+        P = self.P
+        d_theta = jnp.concatenate([jnp.eye(P), jnp.zeros((10, P))])
+        d_states = jnp.concatenate([jnp.zeros((P, self.S, 10)),
+                                    jnp.broadcast_to(jnp.eye(10)[:, None, :], (10, self.S, 10))])
+
+        def tangent(dt_, ds_):
+            return jax.jvp(self._segment_outputs, (theta, states), (dt_, ds_))
+
+        primal, tangents = jax.vmap(tangent)(d_theta, d_states)
+        return jax.tree_util.tree_map(lambda a: a[0], primal), tangents
+
+    # -- residuals -------------------------------------------------------------------------
+    def _weights(self):
+        return self.seg.mask / self.sigma[None, None, :]
+
+    def residual(self, theta, states) -> np.ndarray:
+        pred, end = self._outputs(jnp.asarray(theta), jnp.asarray(states))
+        return self._assemble_residual(np.asarray(pred), np.asarray(end), np.asarray(states))
+
+    def _assemble_residual(self, pred, end, states):
+        data = ((pred - self.seg.y) * self._weights()).ravel()
+        cont = ((states[self.next_index] - end[self.valid_next]) / CONTINUITY_SCALE
+                * self.continuity_weight).ravel()
+        return np.concatenate([data, cont])
+
+    def residual_and_jacobian(self, theta, states):
+        """Residual vector r and dense Jacobian dr/d(theta, states) (states flattened S x 10)."""
+        states = np.asarray(states)
+        (pred, end), (dpred, dend) = self._jvps(jnp.asarray(theta), jnp.asarray(states))
+        pred, end, dpred, dend = map(np.asarray, (pred, end, dpred, dend))
+        r = self._assemble_residual(pred, end, states)
+        P, S = self.P, self.S
+        w = self._weights()
+        rows_per_seg = w[0].size
+        n_data = S * rows_per_seg
+        n_cont = len(self.valid_next) * 10
+        J = np.zeros((n_data + n_cont, P + 10 * S))
+        # Data rows: parameters, then each segment's own state block.
+        Jd = dpred * w[None]  # (P + 10, S, L + 1, C)
+        J[:n_data, :P] = Jd[:P].reshape(P, -1).T
+        block = Jd[P:].reshape(10, S, rows_per_seg)  # (10, S, rows)
+        for j in range(S):
+            J[j * rows_per_seg:(j + 1) * rows_per_seg, P + 10 * j:P + 10 * (j + 1)] = block[:, j].T
+        # Continuity rows: (states[next] - end[j]) / scale.
+        scale = CONTINUITY_SCALE / self.continuity_weight
+        for k, (j, nxt) in enumerate(zip(self.valid_next, self.next_index)):
+            rows = slice(n_data + 10 * k, n_data + 10 * (k + 1))
+            J[rows, :P] = -dend[:P, j, :].T / scale[:, None]
+            J[rows, P + 10 * j:P + 10 * (j + 1)] = -dend[P:, j, :].T / scale[:, None]
+            J[rows, P + 10 * nxt:P + 10 * (nxt + 1)] += np.diag(1.0 / scale)
+        return r, J
+
+    def residual_jax(self, x):
+        """The full residual vector as a JAX function of x = (theta, states.ravel())."""
+        theta, states = x[:self.P], x[self.P:].reshape(self.S, 10)
+        pred, end = self._segment_outputs(theta, states)
+        w = jnp.asarray(self._weights())
+        data = ((pred - jnp.asarray(self.seg.y)) * w).ravel()
+        cont = ((states[self.next_index] - end[self.valid_next]) / CONTINUITY_SCALE
+                * self.continuity_weight).ravel()
+        return jnp.concatenate([data, cont])
+
+    def loss_function(self, rows):
+        """0.5 |r[rows]|^2 as a JAX-traceable function of the full unknown vector."""
+        rows = jnp.asarray(np.asarray(rows))
+        return lambda x: 0.5 * jnp.sum(self.residual_jax(x)[rows] ** 2)
+
+    def predictions(self, theta, states):
+        pred, end = self._outputs(jnp.asarray(theta), jnp.asarray(states))
+        return np.asarray(pred), np.asarray(end)
+
+    def data_rows(self) -> int:
+        return self.S * self.seg.mask[0].size

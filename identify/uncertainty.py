@@ -1,0 +1,113 @@
+"""Uncertainty at the optimum: Gauss-Newton covariance, intervals, correlations and an
+identifiability report in words.
+
+The covariance of all unknowns is s^2 (J^T J)^+ with J the weighted Jacobian; the block of
+the fitted parameters is their marginal covariance with the segment states profiled out
+(equivalently the inverse of the Schur complement of J^T J). Parameters live in log space,
+so the standard deviation of theta_i is a relative one, the 95% interval
+p exp(+-1.96 sigma_theta) stays positive, and the report can speak of ratios and products.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+# A parameter whose relative standard deviation exceeds this is reported as not identifiable
+# from the data (its interval is still given, and is wide).
+IDENTIFIABLE_REL_STD = 0.25
+# Singular directions weaker than this fraction of the strongest are treated as unresolved.
+RCOND = 1e-10
+
+
+@dataclasses.dataclass
+class Uncertainty:
+    names: tuple[str, ...]
+    values: np.ndarray
+    std: np.ndarray  # physical units (delta method), inf where not determined
+    rel_std: np.ndarray  # standard deviation of log(p)
+    ci95: np.ndarray  # (P, 2)
+    correlation: np.ndarray  # (P, P)
+    singular_values: np.ndarray  # of the profiled, weighted Jacobian (log-parameter space)
+    directions: np.ndarray  # (P, P) right singular vectors, columns, weakest last
+    identifiable: np.ndarray  # (P,) bool
+    scale: float  # s^2 applied to the covariance
+    statements: list[str]
+
+
+def _combination_words(names, v, threshold=0.25):
+    terms = [(names[i], v[i]) for i in np.argsort(-np.abs(v)) if abs(v[i]) >= threshold]
+    if len(terms) == 1:
+        return terms[0][0]
+    lead = terms[0][1]
+    num = [n for n, c in terms if np.sign(c) == np.sign(lead)]
+    den = [n for n, c in terms if np.sign(c) != np.sign(lead)]
+    text = " * ".join(num)
+    if den:
+        text = f"{text} / ({' * '.join(den)})" if len(den) > 1 else f"{text} / {den[0]}"
+    return text
+
+
+def gauss_newton_uncertainty(J: np.ndarray, residual: np.ndarray, n_params: int,
+                             names, values, noise_known: bool) -> Uncertainty:
+    """J: weighted Jacobian at the optimum, columns = P log-parameters then the states."""
+    names = tuple(names)
+    P = n_params
+    n, m = J.shape
+    dof = max(n - m, 1)
+    chi2_red = float(residual @ residual) / dof
+    # With noise levels estimated from the residuals chi2_red is ~1 by construction; with
+    # given levels, a poor model fit (chi2_red > 1) inflates the intervals, never shrinks them.
+    scale = chi2_red if not noise_known else max(1.0, chi2_red)
+    A = J.T @ J
+    if P == 0:
+        return Uncertainty(names, np.array([]), np.array([]), np.array([]), np.zeros((0, 2)),
+                           np.zeros((0, 0)), np.array([]), np.zeros((0, 0)),
+                           np.array([], bool), scale, [])
+    # Profile the states out: Schur complement of the state block.
+    App, Aps, Ass = A[:P, :P], A[:P, P:], A[P:, P:]
+    if Ass.size:
+        S = App - Aps @ np.linalg.pinv(Ass, rcond=RCOND, hermitian=True) @ Aps.T
+    else:
+        S = App
+    S = 0.5 * (S + S.T)
+    evals, evecs = np.linalg.eigh(S)
+    evals = np.clip(evals, 0.0, None)
+    order = np.argsort(-evals)
+    evals, evecs = evals[order], evecs[:, order]
+    sv = np.sqrt(evals)
+    top = max(sv[0], 1e-300)
+    resolved = sv > np.sqrt(RCOND) * top
+    inv = np.zeros_like(evals)
+    inv[resolved] = 1.0 / evals[resolved]
+    cov = scale * (evecs * inv) @ evecs.T
+    var = np.diag(cov).copy()
+    # A parameter with weight in an unresolved direction has no finite variance.
+    unresolved_weight = (evecs[:, ~resolved] ** 2).sum(axis=1) if (~resolved).any() else np.zeros(P)
+    var[unresolved_weight > 1e-6] = np.inf
+    rel = np.sqrt(var)
+    values = np.asarray(values, dtype=float)
+    std = values * rel
+    with np.errstate(over="ignore", invalid="ignore"):
+        ci = np.stack([values * np.exp(-1.96 * rel), values * np.exp(1.96 * rel)], axis=1)
+        d = np.sqrt(np.where(np.isfinite(var), var, np.nan))
+        corr = cov / np.outer(d, d)
+    identifiable = np.isfinite(rel) & (rel < IDENTIFIABLE_REL_STD)
+    statements = []
+    for i, n_ in enumerate(names):
+        if not np.isfinite(rel[i]):
+            statements.append(f"{n_}: not identifiable - the data carry no information on it "
+                              "(its columns of the Jacobian vanish); it stays at its start value")
+        elif not identifiable[i]:
+            statements.append(f"{n_}: not identifiable - relative std {rel[i]:.0%} "
+                              "(the data barely constrain it)")
+    for k in range(len(sv)):
+        if not resolved[k]:
+            continue
+        rel_k = np.sqrt(scale) / sv[k]
+        if rel_k >= IDENTIFIABLE_REL_STD and np.count_nonzero(np.abs(evecs[:, k]) >= 0.25) > 1:
+            statements.append(f"poorly determined combination: {_combination_words(names, evecs[:, k])}"
+                              f" (relative std {rel_k:.0%} along this direction)")
+    return Uncertainty(names, values, std, rel, ci, corr, sv, evecs, identifiable, scale,
+                       statements)
