@@ -167,8 +167,7 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] = DEFAULT_FIT, preset: str = 
     def rj(x):
         return problem.residual_and_jacobian(x[:P], x[P:].reshape(S, 10))
 
-    def res(x):
-        return problem.residual(x[:P], x[P:].reshape(S, 10))
+    res = None  # trial points are evaluated with their Jacobian (one compiled function)
 
     def solve(x_init, free, rows, iters):
         if method == "lm":
@@ -187,7 +186,7 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] = DEFAULT_FIT, preset: str = 
     history = list(result.history)
     if not noise_known:
         # Second pass: noise levels from the residual RMS of each channel.
-        pred, _ = problem.predictions(result.x[:P], result.x[P:].reshape(S, 10))
+        pred = problem.predictions(result.x[:P], result.x[P:].reshape(S, 10))[0]
         m = seg.mask & ~validation[:, None, None]
         err = (pred - seg.y)
         rms = np.sqrt(np.array([np.sum((err[..., k] ** 2)[m[..., k]]) / max(m[..., k].sum(), 1)

@@ -63,6 +63,7 @@ class Problem:
                               u=jnp.asarray(segments.u))
         self._outputs = jax.jit(self._segment_outputs)
         self._jvps = jax.jit(self._tangent_outputs)
+        self._compiled_jvps = False
 
     # -- parameters ------------------------------------------------------------------------
     def params(self, theta) -> Params:
@@ -123,6 +124,7 @@ class Problem:
         """Residual vector r and dense Jacobian dr/d(theta, states) (states flattened S x 10)."""
         states = np.asarray(states)
         (pred, end), (dpred, dend) = self._jvps(jnp.asarray(theta), jnp.asarray(states))
+        self._compiled_jvps = True
         pred, end, dpred, dend = map(np.asarray, (pred, end, dpred, dend))
         r = self._assemble_residual(pred, end, states)
         P, S = self.P, self.S
@@ -162,7 +164,12 @@ class Problem:
         return lambda x: 0.5 * jnp.sum(self.residual_jax(x)[rows] ** 2)
 
     def predictions(self, theta, states):
-        pred, end = self._outputs(jnp.asarray(theta), jnp.asarray(states))
+        """Model outputs (S, L + 1, C) and segment end states; reuses the compiled Jacobian
+        function when it exists, so a fit compiles one function."""
+        if self._compiled_jvps:
+            (pred, end), _ = self._jvps(jnp.asarray(theta), jnp.asarray(states))
+        else:
+            pred, end = self._outputs(jnp.asarray(theta), jnp.asarray(states))
         return np.asarray(pred), np.asarray(end)
 
     def data_rows(self) -> int:

@@ -162,23 +162,33 @@ def imex_step(params, ref, terrain, law, command, state: State, dt, classic: boo
 
     # Stage 1: explicit evaluation at the old state.
     kin1 = model.kinematics(params, ref, terrain, q, qd)
-    Lc1 = model.cholesky4(model.mass_matrix(params, kin1))
-    a1 = _slow_acceleration(params, kin1, Lc1, tau_arm)
+    a1 = _slow_acceleration(params, kin1, model.cholesky4(model.mass_matrix(params, kin1)), tau_arm)
     dq1 = qd
-    # Stage 2.
-    q2 = q + h * dq1
+
+    # Stages 2 and 3 have one structure; a two-iteration scan traces it once (half the
+    # compiled code). Row i of the coefficients combines stage 1 and the previous implicit
+    # stage: q_i = q_n + dt (c1 dq1 + c2 dq_prev), qbd_i^E = qbd_n + dt (c1 a1 + c2 a_prev +
+    # c3 r_prev), base_i = w_n + dt c3 g_prev.
+    dtype = q.dtype
+    coeffs = jnp.array([[_GAMMA, 0.0, 0.0], [_DELTA, 1.0 - _DELTA, 1.0 - _GAMMA]], dtype=dtype)
+
+    def stage(carry, c):
+        dq_prev, a_prev, r_prev, g_prev, w_prev = carry
+        q_i = q + dt * (c[0] * dq1 + c[1] * dq_prev)
+        qbd_explicit = qbd_n + dt * (c[0] * a1 + c[1] * a_prev + c[2] * r_prev)
+        base = w_n + dt * c[2] * g_prev
+        w_i, g_i, qbd_i, kin_i, Lc_i, r_i = _implicit_stage(
+            params, ref, terrain, law, command, q_i, qbd_explicit, base, h, w_prev, r_prev,
+            classic)
+        a_i = _slow_acceleration(params, kin_i, Lc_i, tau_arm)
+        dq_i = jnp.concatenate([qbd_i, w_i])
+        return (dq_i, a_i, r_i, g_i, w_i), (q_i, dq_i)
+
     zero4 = jnp.zeros_like(qbd_n)
-    w2, g2, qbd2, kin2, Lc2, r2 = _implicit_stage(params, ref, terrain, law, command, q2,
-                                                  qbd_n + h * a1, w_n, h, w_n, zero4, classic)
-    a2 = _slow_acceleration(params, kin2, Lc2, tau_arm)
-    dq2 = jnp.concatenate([qbd2, w2])
-    # Stage 3 = the new state (both tableaus stiffly accurate).
-    q3 = q + dt * (_DELTA * dq1 + (1.0 - _DELTA) * dq2)
-    qbd3_explicit = qbd_n + dt * (_DELTA * a1 + (1.0 - _DELTA) * a2 + (1.0 - _GAMMA) * r2)
-    base3 = w_n + (1.0 - _GAMMA) * dt * g2
-    w3, _, qbd3, _, _, _ = _implicit_stage(params, ref, terrain, law, command, q3,
-                                           qbd3_explicit, base3, h, w2, r2, classic)
-    return State(q3, jnp.concatenate([qbd3, w3]))
+    init = (jnp.zeros_like(qd), zero4, zero4, jnp.zeros_like(w_n), w_n)
+    _, (qs, dqs) = jax.lax.scan(stage, init, coeffs)
+    # Stage 3 is the new state (both tableaus are stiffly accurate).
+    return State(qs[1], dqs[1])
 
 
 def rates(params, ref, terrain, law, command, state: State, classic: bool = False):

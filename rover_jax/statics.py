@@ -28,11 +28,13 @@ def _potential(params: Params, x):
     return V
 
 
+@jax.jit
 def static_equilibrium(params: Params) -> StaticRef:
     """z_s, theta0 and the arm holding torque of the static rover on flat ground.
 
     Newton on dV = 0 from the unloaded level chassis; V is nearly quadratic, so it converges
-    in a few iterations. Differentiable in every parameter (unrolled fixed iterations).
+    in a few iterations. Differentiable in every parameter (unrolled fixed iterations);
+    jitted, since op-by-op its twelve Hessians take seconds.
     """
     grad = jax.grad(_potential, argnums=1)
     hess = jax.hessian(_potential, argnums=1)

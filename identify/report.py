@@ -1,0 +1,115 @@
+"""What a fit tells its user: the table, the JSON, and figures of fitted against measured."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+
+import numpy as np
+
+from .fit import FitResult
+
+
+def _fmt(v):
+    if v is None or not np.isfinite(v):
+        return "-"
+    return f"{v:.6g}"
+
+
+def table(result: FitResult, truth: dict | None = None) -> str:
+    u = result.uncertainty
+    head = f"{'parameter':<10} {'estimate':>12} {'std':>11} {'95% interval':>27} {'start':>11}"
+    if truth:
+        head += f" {'truth':>11} {'error':>8}"
+    lines = [head, "-" * len(head)]
+    for i, n in enumerate(result.names):
+        ci = f"[{_fmt(u.ci95[i, 0])}, {_fmt(u.ci95[i, 1])}]" if np.isfinite(u.std[i]) else "not identifiable"
+        row = (f"{n:<10} {_fmt(result.values[i]):>12} {_fmt(u.std[i]):>11} {ci:>27} "
+               f"{_fmt(result.start[i]):>11}")
+        if truth and n in truth:
+            err = result.values[i] / truth[n] - 1.0
+            row += f" {_fmt(truth[n]):>11} {err:>+8.2%}"
+        if not u.identifiable[i]:
+            row += "  (!)"
+        lines.append(row)
+    lines.append("")
+    lines.append("rms of residuals (training): " + ", ".join(
+        f"{c}={v:.3g}" for c, v in result.rms.items()))
+    if result.validation_rms:
+        lines.append("rms of residuals (held out): " + ", ".join(
+            f"{c}={v:.3g}" for c, v in result.validation_rms.items()))
+    lines.append(f"noise levels {'from the log metadata' if result.noise_known else 'estimated from the residuals'}")
+    lines.append(f"converged: {result.converged} after {result.iterations} iterations "
+                 f"({result.method}, {result.seconds:.1f} s)")
+    if u.statements:
+        lines.append("identifiability:")
+        lines += [f"  - {s}" for s in u.statements]
+    else:
+        lines.append("identifiability: every fitted parameter is determined by the data")
+    return "\n".join(lines)
+
+
+def write_json_atomic(path: str, obj: dict) -> None:
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=".json")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(obj, fh, indent=2)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def figures(result: FitResult, out_dir: str) -> list[str]:
+    """measured-vs-fitted channels and residuals, one PNG each (written atomically)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    prob = result.problem
+    seg = prob.seg
+    S = prob.S
+    pred, _ = prob.predictions(result.x[:prob.P], result.x[prob.P:].reshape(S, 10))
+    t_samples = np.concatenate([seg.t[:, :1], seg.t + seg.dt], axis=1)  # (S, L + 1)
+    channels = seg.channels
+    first = seg.log_index == 0
+    n = len(channels)
+    cols = 2
+    rows = int(np.ceil(n / cols))
+    paths = []
+    os.makedirs(out_dir, exist_ok=True)
+    validation = set(result.validation_segments.tolist())
+    for kind in ("channels", "residuals"):
+        fig, axes = plt.subplots(rows, cols, figsize=(12, 1.8 * rows + 1), sharex=True,
+                                 squeeze=False)
+        for k, c in enumerate(channels):
+            ax = axes[k // cols, k % cols]
+            for j in np.nonzero(first)[0]:
+                m = seg.mask[j, :, k]
+                tt, yy, pp = t_samples[j][m], seg.y[j, m, k], pred[j, m, k]
+                colour = "tab:orange" if j in validation else "tab:blue"
+                if kind == "channels":
+                    ax.plot(tt, yy, ".", ms=1.5, color="0.6")
+                    ax.plot(tt, pp, "-", lw=1.0, color=colour)
+                else:
+                    ax.plot(tt, yy - pp, ".", ms=1.5, color=colour)
+            ax.set_ylabel(c, fontsize=8)
+            ax.tick_params(labelsize=7)
+        for ax in axes[-1]:
+            ax.set_xlabel("t [s]")
+        title = ("measured (grey) and fitted (blue: training, orange: held out)"
+                 if kind == "channels" else "residuals, measured - fitted (orange: held out)")
+        fig.suptitle(f"{title}; segments start from fitted states", fontsize=10)
+        fig.tight_layout()
+        path = os.path.join(out_dir, f"fit_{kind}.png")
+        tmp = path + ".tmp.png"
+        fig.savefig(tmp, dpi=90)
+        plt.close(fig)
+        os.replace(tmp, path)
+        paths.append(path)
+    return paths

@@ -1,0 +1,118 @@
+"""The `rover-jax` command line: one entry point, one subcommand per module.
+
+Each subcommand lives in a module exposing `add_parser(subparsers)` and `run(args) -> int`.
+Modules are imported lazily and skipped when they do not exist yet, so the command line
+works while identify / tune / reproduce are still being written. Exit status (INTERFACES.md):
+0 success, 2 bad input (one line on stderr, no traceback), 1 anything else.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+import traceback
+
+# Subcommand modules, in the order they appear in --help.
+SUBCOMMAND_MODULES = (
+    "rover_jax.simulate",
+    "identify.cli",
+    "tune.cli",
+    "rover_jax.reproduce",
+    "rover_jax.bench",
+)
+
+
+class UsageError(ValueError):
+    """Bad command-line input that argparse cannot see (inconsistent options, a rate that
+    does not divide the step...). The message is one line; main() exits with status 2.
+    Other modules may subclass it for their own bad-input errors."""
+
+
+def _bad_input_errors() -> tuple[type[BaseException], ...]:
+    from .logs import LogError
+    from .params import ParameterError
+    from .terrain import TerrainSpecError
+
+    return (UsageError, ParameterError, LogError, TerrainSpecError)
+
+
+def _missing(err: ModuleNotFoundError, name: str) -> bool:
+    """True if `err` says that `name` itself (or a package above it) does not exist, as
+    opposed to the module existing and failing to import something else."""
+    missing = err.name or ""
+    return name == missing or name.startswith(missing + ".")
+
+
+def _load_modules():
+    modules = []
+    for name in SUBCOMMAND_MODULES:
+        try:
+            modules.append(importlib.import_module(name))
+        except ModuleNotFoundError as err:
+            if not _missing(err, name):
+                raise
+    return modules
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line on stderr (INTERFACES.md), still status 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {_one_line(message)} (see {self.prog} --help)\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="rover-jax",
+        description="Differentiable JAX simulator of a planar planetary rover: simulate, "
+                    "identify, tune, benchmark.")
+    try:
+        from . import __version__
+        parser.add_argument("--version", action="version", version=f"rover-jax {__version__}")
+    except ImportError:  # pragma: no cover
+        pass
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for module in _load_modules():
+        before = set(subparsers.choices)
+        module.add_parser(subparsers)
+        for name in set(subparsers.choices) - before:
+            sub = subparsers.choices[name]
+            if sub.get_default("_run") is None:
+                sub.set_defaults(_run=module.run)
+    return parser
+
+
+def _one_line(message: str) -> str:
+    return " ".join(str(message).split()) or "bad input"
+
+
+def main(argv=None) -> int:
+    """Run the command line; returns the exit status (the console script exits with it)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exit_:  # argparse: 2 on a usage error, 0 for --help
+        return exit_.code if isinstance(exit_.code, int) else (0 if exit_.code is None else 2)
+    run = getattr(args, "_run", None)
+    if run is None:
+        parser.print_help(sys.stderr)
+        return 2
+    bad_input = _bad_input_errors()
+    try:
+        status = run(args)
+    except bad_input as err:
+        print(f"rover-jax: error: {_one_line(err)}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("rover-jax: interrupted", file=sys.stderr)
+        return 130
+    except Exception:  # noqa: BLE001 - anything else is a bug or an environment failure
+        traceback.print_exc()
+        return 1
+    return 0 if status is None else int(status)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,443 @@
+"""`rover-jax simulate`: run one scenario and write a log (INTERFACES.md, Command line).
+
+Log layout. Row k holds the measured outputs at t_k and the inputs applied from t_k to
+t_{k+1}; the first row is the initial state. Inputs are held constant over each log interval
+(zero-order hold at the log's own sample times) and integrated in `substeps` steps of --dt,
+so a log is an exact record of what was applied: replaying it with `--inputs` reproduces its
+outputs to rounding. The arm servo (when used) is evaluated once per log interval from the
+state at its start, through the rollout's `policy` hook, for the same reason.
+
+The rollout runs in chunks of fixed length (one jitted function, compiled once and reused
+for every chunk and every run with the same shapes), carrying the state, so a long run can
+report progress.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import math
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .actuators import OpenLoop
+from .cli import UsageError
+from .logs import LOG_FORMATS, PLANAR_INPUTS, PLANAR_OUTPUTS, LogError, _si_unit, read_log, write_log
+from .params import PARAM_NAMES, PRESETS, parse_assignments, preset, to_dict
+from .rollout import Inputs, initial_state, measurements, rollout
+from .statics import static_equilibrium
+from .terrain import TERRAIN_KINDS, parse_terrain_spec
+
+# Arm PD servo about the reference angle (MODEL.md has no arm controller for open-loop runs):
+# tau_arm = tau_hold + K (psi_ref - psi) - D psi'. With the arm's inertia about its joint,
+# about 6.7 kg m^2 for the preset, that is a 17 rad/s, well-damped loop.
+SERVO_K = 2000.0  # [N m / rad]
+SERVO_D = 300.0  # [N m s / rad]
+# The servo is sampled once per log interval; its damping term D h / J must stay well below
+# 2 for the sampled loop to be stable, which bounds the log interval when it is used.
+SERVO_MAX_INTERVAL = 0.02  # [s]
+# Simulated time per jitted chunk (progress granularity).
+CHUNK_SECONDS = 2.0
+
+EXCITE_HELP = """\
+--excite program (wheel torques in N m, arm in rad, t in s, D = duration):
+wheel torque = drive + chirp + steps, on each wheel:
+  drive: front 4, rear 12 times cos(pi t / D) (40 N of traction per wheel at the start,
+         braking by the end);
+  chirp: amplitude front 15, rear 45; linear chirp 0.2 -> 5 Hz over D on the front wheel and
+         5 -> 0.2 Hz on the rear, so the two wheel inputs are not collinear;
+  steps: front 10, rear 30 times a level alternating +1, -0.6, held 0.4-1.2 s at random
+         (seeded by --seed, independently per wheel): positive on average, so the rover
+         rolls forward, some 5-10 m over 10 s;
+  peak |torque| <= 29 front, <= 87 rear: tractions below 300 N per wheel, well inside the
+  Dugoff linear range (mu F_z / 2 is about 530 N with the preset): the tyres never saturate.
+arm: the servo tracks psi0 + 0.25 sin(2 pi 0.3 t) + 0.12 sin(2 pi 1.1 t) rad, faded in over
+  the first 0.5 s."""
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "simulate", help="run a scenario and write a log",
+        description="Simulate the planar rover open-loop and write a log (CSV, Parquet or NPZ) "
+                    "whose metadata carries the true parameters.",
+        epilog=EXCITE_HELP + "\n\nNoise: --noise LEVEL adds Gaussian noise to every measured "
+               "output column with std = LEVEL times the std of that clean column over the run "
+               "(LEVEL 0.01 = 1%); the per-column std is written to the metadata 'noise_std'. "
+               "Inputs and t are never noisy.",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", default="paper", help=f"parameter preset ({', '.join(PRESETS)})")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a parameter (repeatable or comma-separated); names: "
+                        + ", ".join(PARAM_NAMES))
+    p.add_argument("--terrain", default=None, metavar="SPEC",
+                   help=f"terrain: {TERRAIN_KINDS}; default flat (with --inputs: the log's own "
+                        "metadata terrain if it has one)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="simulated time [s] (default 10; with --inputs the log's span)")
+    p.add_argument("--dt", type=float, default=1e-3, metavar="S",
+                   help="integration step [s] (default 1e-3)")
+    p.add_argument("--rate", type=float, default=None, metavar="HZ",
+                   help="log sample rate [Hz] (default 100); 1/(rate dt) must be an integer. "
+                        "Not with --inputs, which logs at the input log's own times")
+    p.add_argument("--v0", type=float, default=0.0, metavar="V",
+                   help="initial forward speed [m/s] from the static equilibrium, wheels rolling "
+                        "without slip (default 0: at rest)")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--inputs", metavar="LOG",
+                     help="replay the input columns (torque_f, torque_r, torque_arm) of LOG "
+                          "open-loop, zero-order hold between its samples; without torque_arm "
+                          "the arm servo holds psi0")
+    src.add_argument("--torque", default=None, metavar="T_F,T_R",
+                     help="constant wheel torques [N m] (default 0,0); the arm servo holds psi0")
+    src.add_argument("--excite", action="store_true",
+                     help="rich excitation for identification (chirps, steps, arm motion; "
+                          "see below)")
+    p.add_argument("--noise", type=float, default=0.0, metavar="LEVEL",
+                   help="relative sensor noise (see below; default 0)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the noise and the --excite steps")
+    p.add_argument("--scheme", choices=("imex", "rk4"), default="imex",
+                   help="integrator (default imex; rk4 needs dt near 1e-5 for stiff tyres)")
+    p.add_argument("--out", metavar="FILE", help="log to write: .csv, .parquet or .npz")
+    p.add_argument("--json", metavar="FILE", help="write summary numbers as JSON")
+    p.add_argument("--plot", metavar="FILE.png", help="write a figure of the main channels")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    return p
+
+
+# ---------------------------------------------------------------------------------------------
+# The jitted chunk
+
+
+def _arm_servo(params, ref, terrain, state, t, u, pstate):
+    """u = (T_F, T_R, psi_ref - psi0) -> command (T_F, T_R, tau_arm) by the arm PD servo."""
+    psi_ref = params.psi0 + u[2]
+    tau = ref.tau_hold + SERVO_K * (psi_ref - state.q[3]) - SERVO_D * state.qd[3]
+    return jnp.stack([u[0], u[1], tau]), pstate
+
+
+def _record_raw(params, ref, terrain, law, command, state):
+    return state, command
+
+
+@functools.partial(jax.jit, static_argnames=("substeps", "scheme", "servo"))
+def _chunk(params, ref, terrain, state, t, dt, u, *, substeps, scheme, servo):
+    """Integrate len(t) log intervals from `state`. Returns (state at the end, the measured
+    channels of each interval's start state under its command)."""
+    law = OpenLoop()
+    final, _, (ends, commands) = rollout(
+        params, terrain, state, Inputs(t=t, dt=dt, u=u), law=law,
+        policy=_arm_servo if servo else None, substeps=substeps, scheme=scheme,
+        record=_record_raw, checkpoint=False, ref=ref)
+    starts = jax.tree_util.tree_map(lambda s, e: jnp.concatenate([s[None], e[:-1]]), state, ends)
+    rows = jax.vmap(lambda s, c: measurements(params, ref, terrain, law, c, s))(starts, commands)
+    return final, rows
+
+
+_static_equilibrium = jax.jit(static_equilibrium)
+
+
+def run_intervals(params, terrain, state0, t, dt, u, *, substeps: int, scheme: str = "imex",
+                  servo: bool, chunk: int, progress=None) -> dict[str, np.ndarray]:
+    """Simulate len(t) log intervals (numpy arrays t, dt (K,), u (K, 3)) in chunks of `chunk`
+    intervals; returns the measured channels per interval start, (K,) numpy arrays each."""
+    K = t.shape[0]
+    n_chunks = -(-K // chunk)
+    pad = n_chunks * chunk - K
+    if pad:  # the padding repeats the last interval; its rows are dropped
+        t = np.concatenate([t, t[-1] + dt[-1] * np.arange(1, pad + 1)])
+        dt = np.concatenate([dt, np.full(pad, dt[-1])])
+        u = np.concatenate([u, np.repeat(u[-1:], pad, axis=0)])
+    ref = _static_equilibrium(params)
+    state = state0
+    pieces = []
+    start = time.perf_counter()
+    for c in range(n_chunks):
+        sl = slice(c * chunk, (c + 1) * chunk)
+        state, rows = _chunk(params, ref, terrain, state, jnp.asarray(t[sl]), jnp.asarray(dt[sl]),
+                             jnp.asarray(u[sl]), substeps=substeps, scheme=scheme, servo=servo)
+        pieces.append(jax.device_get(rows))
+        if progress is not None:
+            done = min((c + 1) * chunk, K)
+            progress(done, K, time.perf_counter() - start)
+    return {k: np.concatenate([p[k] for p in pieces])[:K].astype(np.float64) for k in pieces[0]}
+
+
+# ---------------------------------------------------------------------------------------------
+# Input programs (numpy, sampled at the log times: one row per log interval)
+
+
+def excitation(t: np.ndarray, duration: float, seed: int) -> np.ndarray:
+    """The --excite program at times t: (K, 3) = (T_F [N m], T_R [N m], psi_ref - psi0 [rad])."""
+    D = max(float(duration), 1e-9)
+    drive = np.cos(np.pi * np.clip(t / D, 0.0, 1.0))
+    f0, f1 = 0.2, 5.0
+    up = np.sin(2 * np.pi * (f0 * t + 0.5 * (f1 - f0) * t**2 / D))
+    down = np.sin(2 * np.pi * (f1 * t + 0.5 * (f0 - f1) * t**2 / D) + 0.7)
+    rng = np.random.default_rng([int(seed), 1])
+    steps = []
+    for _ in range(2):  # each wheel: levels alternate +1, -0.6 with random hold times
+        edges = np.cumsum(rng.uniform(0.4, 1.2, size=int(D / 0.4) + 3)) - rng.uniform(0.0, 0.4)
+        n = np.searchsorted(edges, t, side="right")
+        steps.append(np.where(n % 2 == 0, 1.0, -0.6))
+    T_F = 4.0 * drive + 15.0 * up + 10.0 * steps[0]
+    T_R = 12.0 * drive + 45.0 * down + 30.0 * steps[1]
+    fade = 0.5 - 0.5 * np.cos(np.pi * np.clip(t / 0.5, 0.0, 1.0))
+    arm = fade * (0.25 * np.sin(2 * np.pi * 0.3 * t) + 0.12 * np.sin(2 * np.pi * 1.1 * t))
+    return np.stack([T_F, T_R, arm], axis=1)
+
+
+def _parse_torque(text: str | None) -> tuple[float, float]:
+    if text is None:
+        return 0.0, 0.0
+    parts = [p.strip() for p in str(text).split(",")]
+    if len(parts) != 2:
+        raise UsageError(f"--torque expects T_F,T_R (two numbers), got {text!r}")
+    try:
+        values = tuple(float(p) for p in parts)
+    except ValueError:
+        raise UsageError(f"--torque expects two numbers, got {text!r}") from None
+    if not all(math.isfinite(v) for v in values):
+        raise UsageError(f"--torque values must be finite, got {text!r}")
+    return values
+
+
+def _check_positive(name: str, value) -> None:
+    if value is not None and not (math.isfinite(value) and value > 0):
+        raise UsageError(f"{name} must be a positive number, got {value}")
+
+
+def _check_output_paths(args) -> None:
+    if args.out is not None:
+        ext = os.path.splitext(args.out)[1].lower()
+        if ext not in LOG_FORMATS:
+            raise UsageError(f"--out {args.out}: unknown log format {ext or '(none)'!r}; use "
+                             ".csv, .parquet or .npz")
+    for opt, path in (("--out", args.out), ("--json", args.json), ("--plot", args.plot)):
+        if path is not None:
+            d = os.path.dirname(os.path.abspath(path))
+            if not os.path.isdir(d):
+                raise UsageError(f"{opt} {path}: directory {d} does not exist")
+    if args.plot is not None and not args.plot.lower().endswith(".png"):
+        raise UsageError(f"--plot {args.plot}: expected a .png file name")
+
+
+# ---------------------------------------------------------------------------------------------
+# Scenario set-up
+
+
+def _uniform_schedule(duration: float, rate: float, dt: float):
+    record_every = int(round(1.0 / (rate * dt)))
+    if record_every < 1 or abs(record_every * rate * dt - 1.0) > 1e-9:
+        raise UsageError(f"--rate {rate:g} Hz does not divide the step: 1/(rate*dt) = "
+                         f"{1.0 / (rate * dt):.6g} must be an integer (dt = {dt:g} s)")
+    n = duration * rate
+    K = int(round(n))
+    if K < 1 or abs(n - K) > 1e-6 * max(1.0, n):
+        raise UsageError(f"--duration {duration:g} s is not a whole number of log intervals at "
+                         f"--rate {rate:g} Hz")
+    # K intervals end at t = duration; one more row holds the state (and command) there.
+    t = np.arange(K + 1, dtype=np.float64) / rate
+    return t, np.full(K + 1, 1.0 / rate), record_every
+
+
+def _replay_schedule(log, duration: float | None, dt: float):
+    t_all = log.t
+    if t_all.size < 2:
+        raise UsageError(f"--inputs {log.path}: needs at least 2 rows to replay, has {t_all.size}")
+    span = float(t_all[-1] - t_all[0])
+    if duration is None:
+        n = t_all.size
+    else:
+        if duration > span * (1 + 1e-12) + 1e-12:
+            raise UsageError(f"--duration {duration:g} s exceeds the span of --inputs "
+                             f"{log.path} ({span:g} s)")
+        n = int(np.searchsorted(t_all - t_all[0], duration * (1 + 1e-12) + 1e-12, side="right"))
+        if n < 2:
+            raise UsageError(f"--duration {duration:g} s covers fewer than 2 rows of {log.path}")
+    t = t_all[:n].astype(np.float64)
+    gaps = np.diff(t)
+    dts = np.append(gaps, gaps[-1])
+    substeps = int(math.ceil(float(gaps.max()) / dt - 1e-6))
+    return t, dts, max(substeps, 1), n
+
+
+def run(args) -> int:
+    jax.config.update("jax_enable_x64", True)
+    for name in ("--dt", "--rate", "--duration"):
+        _check_positive(name, getattr(args, name[2:]))
+    if not (math.isfinite(args.v0)):
+        raise UsageError(f"--v0 must be finite, got {args.v0}")
+    if not (math.isfinite(args.noise) and args.noise >= 0):
+        raise UsageError(f"--noise must be a non-negative number, got {args.noise}")
+    _check_output_paths(args)
+
+    overrides = parse_assignments(args.set)
+    params = preset(args.preset, overrides, dtype=jnp.float64)
+    dt = float(args.dt)
+
+    log = None
+    if args.inputs is not None:
+        if args.rate is not None:
+            raise UsageError("--rate cannot be combined with --inputs (the log's own sample "
+                             "times are used)")
+        log = read_log(args.inputs)
+    terrain_spec = args.terrain
+    if terrain_spec is None:
+        meta_terrain = log.meta.get("terrain") if log is not None else None
+        terrain_spec = meta_terrain if isinstance(meta_terrain, str) else "flat"
+    terrain = parse_terrain_spec(terrain_spec)
+
+    if log is not None:
+        t, dts, substeps, n = _replay_schedule(log, args.duration, dt)
+        duration = float(t[-1] - t[0])
+        rate = None
+        servo = "torque_arm" not in log.columns
+        arm = np.zeros(n) if servo else log.columns["torque_arm"][:n]
+        u = np.stack([log.columns["torque_f"][:n], log.columns["torque_r"][:n], arm], axis=1)
+        program = f"replay of {args.inputs}"
+    else:
+        duration = 10.0 if args.duration is None else float(args.duration)
+        rate = 100.0 if args.rate is None else float(args.rate)
+        t, dts, substeps = _uniform_schedule(duration, rate, dt)
+        servo = True
+        if args.excite:
+            u = excitation(t, duration, args.seed)
+            program = "excite"
+        else:
+            T_F, T_R = _parse_torque(args.torque)
+            u = np.tile(np.array([[T_F, T_R, 0.0]]), (t.size, 1))
+            program = f"torque {T_F:g},{T_R:g}"
+    if servo and float(dts.max()) > SERVO_MAX_INTERVAL * (1 + 1e-9):
+        raise UsageError(f"the arm servo runs once per log interval and needs intervals <= "
+                         f"{SERVO_MAX_INTERVAL:g} s (a rate >= {1 / SERVO_MAX_INTERVAL:g} Hz); "
+                         f"got {float(dts.max()):g} s")
+
+    state0 = initial_state(params, args.v0)
+    per_chunk_s = float(np.median(dts))
+    chunk = max(1, int(round(CHUNK_SECONDS / per_chunk_s)))
+    show = (not args.quiet) and t.size > chunk
+
+    def progress(done, total, elapsed):
+        if show:
+            print(f"simulate: {float(t[done - 1] - t[0]):.1f}/{duration:.1f} s simulated "
+                  f"({elapsed:.1f} s)", file=sys.stderr, flush=True)
+
+    wall = time.perf_counter()
+    rows = run_intervals(params, terrain, state0, t, dts, u, substeps=substeps, scheme=args.scheme, servo=servo, chunk=chunk,
+                         progress=progress)
+    wall = time.perf_counter() - wall
+
+    bad = [c for c in PLANAR_OUTPUTS if not np.all(np.isfinite(rows[c]))]
+    if bad:
+        k = int(np.flatnonzero(~np.isfinite(rows[bad[0]]))[0])
+        raise UsageError(f"the simulation diverged at t = {t[k]:g} s (column {bad[0]}); try a "
+                         f"smaller --dt or --scheme imex")
+
+    columns = {"t": t}
+    columns.update({c: rows[c] for c in PLANAR_INPUTS})
+    columns.update({c: rows[c] for c in PLANAR_OUTPUTS})
+    rng = np.random.default_rng([int(args.seed), 2])
+    noise_std = {}
+    for c in PLANAR_OUTPUTS:
+        std = float(args.noise * np.std(columns[c]))
+        noise_std[c] = std
+        if std > 0:
+            columns[c] = columns[c] + rng.normal(0.0, std, size=columns[c].shape)
+
+    truth = to_dict(params)
+    meta = {
+        "generator": "rover-jax simulate",
+        "preset": args.preset,
+        "overrides": overrides,
+        "parameters": truth,
+        "truth": truth,
+        "terrain": terrain_spec,
+        "dt": dt,
+        "substeps": substeps,
+        "rate": rate,
+        "duration": duration,
+        "v0": float(args.v0),
+        "seed": int(args.seed),
+        "noise": float(args.noise),
+        "noise_std": noise_std,
+        "scheme": args.scheme,
+        "inputs": program,
+        "arm_servo": {"K": SERVO_K, "D": SERVO_D} if servo else None,
+        "units": {c: _si_unit(c) for c in columns},
+    }
+    summary = _summary(columns, truth, duration, wall, args.out)
+    if args.out is not None:
+        write_log(args.out, columns, meta)
+    if args.json is not None:
+        _write_json(args.json, summary)
+    if args.plot is not None:
+        _plot(args.plot, columns, program)
+    if not args.quiet:
+        print(f"simulate: {len(t)} rows, {duration:g} s, x {summary['distance_m']:+.3f} m, "
+              f"final speed {summary['final_vx']:.3f} m/s, wall {wall:.1f} s"
+              + (f" -> {args.out}" if args.out else ""), file=sys.stderr)
+    return 0
+
+
+def _summary(columns, truth, duration, wall, out) -> dict:
+    fz = np.minimum(columns["fz_f"], columns["fz_r"])
+    mu_fz = truth["mu"] * np.stack([columns["fz_f"], columns["fz_r"]])
+    fx = np.abs(np.stack([columns["fx_f"], columns["fx_r"]]))
+    return {
+        "rows": int(columns["t"].size),
+        "duration_s": float(duration),
+        "distance_m": float(columns["x"][-1] - columns["x"][0]),
+        "final_vx": float(columns["vx"][-1]),
+        "max_vx": float(np.max(columns["vx"])),
+        "max_abs_pitch": float(np.max(np.abs(columns["pitch"]))),
+        "max_abs_arm_deviation": float(np.max(np.abs(columns["arm"] - truth["psi0"]))),
+        "min_normal_load": float(np.min(fz)),
+        "liftoff": bool(np.min(fz) < 1.0),  # F_z is a smooth max(., 0) of scale 1 N
+        "max_friction_use": float(np.max(fx / np.maximum(mu_fz, 1e-9))),
+        "max_abs_torque": {c: float(np.max(np.abs(columns[c]))) for c in PLANAR_INPUTS},
+        "wall_s": float(wall),
+        "out": out,
+    }
+
+
+def _write_json(path: str, data: dict) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w", encoding="utf-8") as fh:
+        json.dump(data, fh, indent=2, sort_keys=True)
+        fh.write("\n")
+    os.replace(tmp, path)
+
+
+def _plot(path: str, columns: dict, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = columns["t"]
+    fig, axes = plt.subplots(3, 2, figsize=(11, 8), sharex=True)
+    panels = [
+        (("x",), "x [m]"), (("vx",), "vx [m/s]"),
+        (("pitch", "arm"), "angle [rad]"), (("susp_f", "susp_r"), "compression [m]"),
+        (("torque_f", "torque_r", "torque_arm"), "torque [N m]"),
+        (("fx_f", "fx_r", "fz_f", "fz_r"), "tyre force [N]"),
+    ]
+    for ax, (names, label) in zip(axes.ravel(), panels):
+        for c in names:
+            ax.plot(t, columns[c], label=c, lw=1)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        if len(names) > 1:
+            ax.legend(fontsize=8)
+    for ax in axes[-1]:
+        ax.set_xlabel("t [s]")
+    fig.suptitle(f"rover-jax simulate: {title}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
