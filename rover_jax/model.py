@@ -131,6 +131,10 @@ class Kinematics:
     normal_load: jax.Array  # (2,) F_zi [N] (eq 30, smooth max with 0)
     tread_speed: jax.Array  # (2,) V_i = W_i,x' [m/s]
     mu: jax.Array  # (2,) friction coefficient under each wheel
+    # (13,) configuration quantities the velocity-product terms need (see `_kappa`):
+    # signed half wheelbase (2), terrain slope (2) and curvature (2) at the wheels, the
+    # constraint factor D (2), cos a, sin a, cos b, sin b, L/2.
+    curv: jax.Array
 
 
 def kinematics_autodiff(params: Params, ref: StaticRef, terrain: Terrain, q, qd) -> Kinematics:
@@ -142,15 +146,35 @@ def kinematics_autodiff(params: Params, ref: StaticRef, terrain: Terrain, q, qd)
     f = lambda x: strut_lengths_and_points(params, ref, local, x)
     jac = jax.jacfwd(f)(qb)
     (pos, _), (_, kappa) = jax.jvp(lambda x: jax.jvp(f, (x,), (qbd,)), (qb,), (qbd,))
-    return _finish(params, ref, terrain, q, qbd, pos, jac, kappa)
+    kin = kinematics(params, ref, terrain, q, qd)
+    return dataclasses.replace(kin, pos=pos, jac=jac, kappa=kappa, vel=jac @ qbd)
 
 
-def _finish(params, ref, terrain, q, qbd, pos, jac, kappa) -> Kinematics:
+def _finish(params, ref, terrain, q, qbd, pos, jac, curv) -> Kinematics:
     wheel_x = jnp.stack([pos[4], pos[6]])
     mu = params.mu * friction_scale(terrain, wheel_x)
     zero2 = jnp.zeros((2,), pos.dtype)
-    kin = Kinematics(pos, pos, jac, kappa, zero2, zero2, zero2, zero2, mu)
+    kin = Kinematics(pos, pos, jac, pos, zero2, zero2, zero2, zero2, mu, curv)
     return with_rates(params, ref, kin, q, qbd)
+
+
+def _kappa(kin: Kinematics, qbd):
+    """Velocity-product accelerations (the acceleration of every point with q'' = 0) for
+    rates qbd at the configuration of `kin`; derivation in `kinematics`."""
+    c, h1, h2, D = kin.curv[0:2], kin.curv[2:4], kin.curv[4:6], kin.curv[6:8]
+    ca, sa, cb, sb, half_arm = kin.curv[8], kin.curv[9], kin.curv[10], kin.curv[11], kin.curv[12]
+    thd, bd = qbd[2], qbd[2] + qbd[3]
+    l = kin.pos[8:10]
+    k_Ax, k_Az = -c * ca * thd**2, -c * sa * thd**2
+    ld = kin.jac[8:10] @ qbd
+    Wd_x = kin.jac[jnp.array([4, 6])] @ qbd
+    k_l = ((k_Az - h1 * k_Ax + 2 * ld * thd * (sa - h1 * ca) - h2 * Wd_x**2) / D
+           + l * thd**2)
+    k_Wx = k_Ax + k_l * sa + 2 * ld * ca * thd - l * sa * thd**2
+    k_Wz = k_Az - k_l * ca + 2 * ld * sa * thd + l * ca * thd**2
+    zero = jnp.zeros_like(thd)
+    return jnp.stack([zero, zero, -half_arm * cb * bd**2, -half_arm * sb * bd**2,
+                      k_Wx[0], k_Wz[0], k_Wx[1], k_Wz[1], k_l[0], k_l[1]])
 
 
 def kinematics(params: Params, ref: StaticRef, terrain: Terrain, q, qd) -> Kinematics:
@@ -165,14 +189,12 @@ def kinematics(params: Params, ref: StaticRef, terrain: Terrain, q, qd) -> Kinem
     """
     qb, qbd = q[:4], qd[:4]
     X, Z, theta, psi = qb[0], qb[1], qb[2], qb[3]
-    Xd, Zd, thd, psid = qbd[0], qbd[1], qbd[2], qbd[3]
     x_c, h0, h1c, h2 = local_terrain(params, ref, terrain, qb)
     a = ref.theta0 + theta
     ca, sa = jnp.cos(a), jnp.sin(a)
     z_c = ref.z_s + Z
     b = a + psi
     cb, sb = jnp.cos(b), jnp.sin(b)
-    bd = thd + psid
     half_arm = 0.5 * params.L
     one, zero = jnp.ones_like(X), jnp.zeros_like(X)
 
@@ -197,32 +219,21 @@ def kinematics(params: Params, ref: StaticRef, terrain: Terrain, q, qd) -> Kinem
     J_l = (J_Az - h1[:, None] * J_Ax + (l * (sa - h1 * ca))[:, None] * e_th) / D[:, None]
     J_Wx = J_Ax + sa * J_l + (l * ca)[:, None] * e_th
     J_Wz = J_Az - ca * J_l + (l * sa)[:, None] * e_th
-    # Rates and velocity-product accelerations.
-    Ad_x, Ad_z = Xd - c * sa * thd, Zd + c * ca * thd
-    k_Ax, k_Az = -c * ca * thd**2, -c * sa * thd**2
-    ld = J_l @ qbd
-    Wd_x = J_Wx @ qbd
-    k_l = ((k_Az - h1 * k_Ax + 2 * ld * thd * (sa - h1 * ca) - h2 * Wd_x**2) / D
-           + l * thd**2)
-    k_Wx = k_Ax + k_l * sa + 2 * ld * ca * thd - l * sa * thd**2
-    k_Wz = k_Az - k_l * ca + 2 * ld * sa * thd + l * ca * thd**2
-    del Ad_x, Ad_z
-
     J_C = jnp.stack([jnp.stack([one, zero, zero, zero]), jnp.stack([zero, one, zero, zero])])
     J_P = jnp.stack([jnp.stack([one, zero, -half_arm * sb, -half_arm * sb]),
                      jnp.stack([zero, one, half_arm * cb, half_arm * cb])])
     jac = jnp.concatenate([J_C, J_P, jnp.stack([J_Wx[0], J_Wz[0], J_Wx[1], J_Wz[1]]), J_l])
     pos = jnp.stack([X, z_c, X + half_arm * cb, z_c + half_arm * sb,
                      W_x[0], W_z[0], W_x[1], W_z[1], l[0], l[1]])
-    kappa = jnp.stack([zero, zero, -half_arm * cb * bd**2, -half_arm * sb * bd**2,
-                       k_Wx[0], k_Wz[0], k_Wx[1], k_Wz[1], k_l[0], k_l[1]])
-    return _finish(params, ref, terrain, q, qbd, pos, jac, kappa)
+    curv = jnp.concatenate([c, h1, jnp.broadcast_to(h2, (2,)), D,
+                            jnp.stack([ca, sa, cb, sb, half_arm + zero])])
+    return _finish(params, ref, terrain, q, qbd, pos, jac, curv)
 
 
 def with_rates(params: Params, ref: StaticRef, kin: Kinematics, q, qbd) -> Kinematics:
-    """The rate-dependent parts of `kin` (velocities, strut forces, normal loads, tread
-    speeds) for new chassis rates qbd at the same configuration; exact, since vel = J qbd.
-    kappa (quadratic in the rates) is left as it was."""
+    """The rate-dependent parts of `kin` (velocities, velocity-product accelerations, strut
+    forces, normal loads, tread speeds) for new chassis rates qbd at the same configuration;
+    exact, and cheap: the configuration (and its terrain lookups) is reused."""
     vel = kin.jac @ qbd
     l, ld = kin.pos[8:10], vel[8:10]
     K = jnp.stack([params.K_F, params.K_R])
@@ -231,7 +242,8 @@ def with_rates(params: Params, ref: StaticRef, kin: Kinematics, q, qbd) -> Kinem
     f_strut = K * d - C * ld
     a = ref.theta0 + q[2]
     F_z = _smooth_positive(f_strut * jnp.cos(a) + params.m_w * params.g)
-    return dataclasses.replace(kin, vel=vel, strut_force=f_strut, compression=d, normal_load=F_z,
+    return dataclasses.replace(kin, vel=vel, kappa=_kappa(kin, qbd), strut_force=f_strut,
+                               compression=d, normal_load=F_z,
                                tread_speed=jnp.stack([vel[4], vel[6]]))
 
 

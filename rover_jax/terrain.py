@@ -113,51 +113,63 @@ def _cell(terrain: Terrain, x):
     return i, t
 
 
-def height(terrain: Terrain, x) -> jax.Array:
-    """Ground height h(x) [m] at scalar x [m]: cubic Hermite (Catmull-Rom) on the grid.
-
-    Node slopes are central differences, except at the two edge nodes where they are zero,
-    so the curve joins the constant extension outside the grid with a continuous slope:
-    h is C^1 everywhere and its second derivative is bounded (piecewise polynomial).
-    Only the four neighbouring heights are gathered, so cost does not grow with N.
-    """
+def _node_data(terrain: Terrain, x):
+    """Cell, local coordinate and the quintic Hermite data (values, slopes and curvatures in
+    cell units) at both ends of the cell of x: four gathered heights."""
     h = terrain.heights
     n = h.shape[-1]
     i, t = _cell(terrain, x)
     im1 = jnp.clip(i - 1, 0, n - 1)
     ip2 = jnp.clip(i + 2, 0, n - 1)
-    h0, h1 = h[i], h[i + 1]
-    m0 = jnp.where(i > 0, 0.5 * (h1 - h[im1]), 0.0)
-    m1 = jnp.where(i + 1 < n - 1, 0.5 * (h[ip2] - h0), 0.0)
+    hm, h0, h1, hp = h[im1], h[i], h[i + 1], h[ip2]
+    # Central differences; zero slope and curvature at the two edge nodes, so the curve joins
+    # the constant extension outside the grid C^2.
+    left_inside = i > 0
+    right_inside = i + 1 < n - 1
+    m0 = jnp.where(left_inside, 0.5 * (h1 - hm), 0.0)
+    c0 = jnp.where(left_inside, h1 - 2.0 * h0 + hm, 0.0)
+    m1 = jnp.where(right_inside, 0.5 * (hp - h0), 0.0)
+    c1 = jnp.where(right_inside, hp - 2.0 * h1 + h0, 0.0)
+    return t, h0, m0, c0, h1, m1, c1
+
+
+def _quintic(t, h0, m0, c0, h1, m1, c1):
+    """Value and first two t-derivatives of the quintic Hermite interpolant on [0, 1]."""
     t2 = t * t
     t3 = t2 * t
-    # Hermite basis with slopes per cell (the dx factors cancel in the local coordinate).
-    return (
-        (2 * t3 - 3 * t2 + 1) * h0
-        + (t3 - 2 * t2 + t) * m0
-        + (-2 * t3 + 3 * t2) * h1
-        + (t3 - t2) * m1
-    )
+    t4 = t3 * t
+    t5 = t4 * t
+    value = ((1 - 10 * t3 + 15 * t4 - 6 * t5) * h0 + (t - 6 * t3 + 8 * t4 - 3 * t5) * m0
+             + (0.5 * t2 - 1.5 * t3 + 1.5 * t4 - 0.5 * t5) * c0
+             + (10 * t3 - 15 * t4 + 6 * t5) * h1 + (-4 * t3 + 7 * t4 - 3 * t5) * m1
+             + (0.5 * t3 - t4 + 0.5 * t5) * c1)
+    d1 = ((-30 * t2 + 60 * t3 - 30 * t4) * h0 + (1 - 18 * t2 + 32 * t3 - 15 * t4) * m0
+          + (t - 4.5 * t2 + 6 * t3 - 2.5 * t4) * c0 + (30 * t2 - 60 * t3 + 30 * t4) * h1
+          + (-12 * t2 + 28 * t3 - 15 * t4) * m1 + (1.5 * t2 - 4 * t3 + 2.5 * t4) * c1)
+    d2 = ((-60 * t + 180 * t2 - 120 * t3) * h0 + (-36 * t + 96 * t2 - 60 * t3) * m0
+          + (1 - 9 * t + 18 * t2 - 10 * t3) * c0 + (60 * t - 180 * t2 + 120 * t3) * h1
+          + (-24 * t + 84 * t2 - 60 * t3) * m1 + (3 * t - 12 * t2 + 10 * t3) * c1)
+    return value, d1, d2
+
+
+def height(terrain: Terrain, x) -> jax.Array:
+    """Ground height h(x) [m] at scalar x [m]: quintic Hermite interpolation on the grid.
+
+    Node slopes and curvatures are central differences (zero at the two edge nodes, where
+    the curve joins the constant extension outside the grid), so h is C^2 everywhere: the
+    wheels' accelerations, which contain h'', are continuous, and integrators keep their
+    order and gradients their accuracy on sampled terrain. Only the four neighbouring
+    heights are gathered, so cost does not grow with N.
+    """
+    return _quintic(*_node_data(terrain, x))[0]
 
 
 def height_taylor(terrain: Terrain, x):
-    """(h, h', h'') of the same cubic as `height` at scalar x, from one gather of the four
-    neighbouring heights: what the rover kinematics needs to place a wheel and differentiate
-    its position twice without re-reading the grid."""
-    h = terrain.heights
-    n = h.shape[-1]
-    i, t = _cell(terrain, x)
-    im1 = jnp.clip(i - 1, 0, n - 1)
-    ip2 = jnp.clip(i + 2, 0, n - 1)
-    h0, h1 = h[i], h[i + 1]
-    m0 = jnp.where(i > 0, 0.5 * (h1 - h[im1]), 0.0)
-    m1 = jnp.where(i + 1 < n - 1, 0.5 * (h[ip2] - h0), 0.0)
-    t2 = t * t
-    t3 = t2 * t
-    value = ((2 * t3 - 3 * t2 + 1) * h0 + (t3 - 2 * t2 + t) * m0 + (-2 * t3 + 3 * t2) * h1
-             + (t3 - t2) * m1)
-    d1 = (6 * t2 - 6 * t) * h0 + (3 * t2 - 4 * t + 1) * m0 + (-6 * t2 + 6 * t) * h1 + (3 * t2 - 2 * t) * m1
-    d2 = (12 * t - 6) * h0 + (6 * t - 4) * m0 + (-12 * t + 6) * h1 + (6 * t - 2) * m1
+    """(h, h', h'') of `height` at scalar x, from one gather of the four neighbouring
+    heights: what the rover kinematics needs to place a wheel and differentiate its position
+    twice without re-reading the grid."""
+    n = terrain.heights.shape[-1]
+    value, d1, d2 = _quintic(*_node_data(terrain, x))
     # Outside the grid the profile is the constant edge height.
     x_end = terrain.x0 + (n - 1) * terrain.dx
     inside = (x >= terrain.x0) & (x <= x_end)

@@ -1,0 +1,104 @@
+"""Batching: one vmap over parameters, terrains, initial states and inputs (alone and
+together) equals a Python loop; a jitted rollout traces once for new values; float32 agrees
+with float64."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import rover_jax
+from rover_jax import terrain as terrain_lib
+
+from _scenarios import P, REF, cast_tree, state_vector
+
+DT = 1e-3
+K = 50
+B = 3
+TRACES = {"rollout": 0}
+
+
+def _final_state(params, terrain, state0, u):
+    """Final (12,) state of a K-interval IMEX rollout (record=None)."""
+    final, _, _ = rover_jax.rollout(params, terrain, state0, rover_jax.uniform_inputs(u, DT),
+                                    record=None)
+    return state_vector(final)
+
+
+def _counted_final_state(*args):
+    TRACES["rollout"] += 1  # Python side effect: runs once per trace, not once per call
+    return _final_state(*args)
+
+
+rollout_final = jax.jit(_counted_final_state)
+
+
+def _stack(trees):
+    return jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *trees)
+
+
+def _unstack(tree, i):
+    return jax.tree_util.tree_map(lambda a: a[i], tree)
+
+
+def _inputs(T_F, T_R, arm):
+    t = jnp.arange(K) * DT
+    return jnp.stack([T_F + 10.0 * jnp.sin(2 * np.pi * 5 * t), T_R + 0.0 * t,
+                      REF.tau_hold + arm + 0.0 * t], axis=-1)
+
+
+BATCH = dict(
+    params=_stack([rover_jax.paper_params(K_F=k, mu=m)
+                   for k, m in ((2.0e4, 0.5), (2.87e4, 0.9), (4.0e4, 1.2))]),
+    terrain=terrain_lib.stack_terrains([terrain_lib.sine(0.03, 2.0, x_begin=-1.5),
+                                        terrain_lib.sine(0.05, 1.5, x_begin=-1.5),
+                                        terrain_lib.sine(0.02, 3.0, x_begin=-1.5)]),
+    state0=_stack([rover_jax.initial_state(P, v) for v in (0.0, 0.5, 1.0)]),
+    u=jnp.stack([_inputs(20.0, 30.0, 0.0), _inputs(150.0, 0.0, 5.0), _inputs(-20.0, 40.0, -3.0)]),
+)
+SINGLE = dict(params=P, terrain=terrain_lib.sine(0.04, 2.0, x_begin=-1.5),
+              state0=rover_jax.initial_state(P, 0.8), u=_inputs(25.0, 25.0, 1.0))
+ORDER = ("params", "terrain", "state0", "u")
+
+
+@pytest.mark.parametrize("batched", [("params",), ("terrain",), ("state0", "u"), ORDER],
+                         ids=["params", "terrain", "state_and_inputs", "all"])
+def test_vmap_equals_python_loop(batched):
+    args = [BATCH[k] if k in batched else SINGLE[k] for k in ORDER]
+    in_axes = tuple(0 if k in batched else None for k in ORDER)
+    out = jax.jit(jax.vmap(_final_state, in_axes=in_axes))(*args)
+    loop = np.stack([np.asarray(rollout_final(*[_unstack(a, i) if ax == 0 else a
+                                                 for a, ax in zip(args, in_axes)]))
+                     for i in range(B)])
+    assert out.shape == (B, 12)
+    np.testing.assert_allclose(np.asarray(out), loop, rtol=1e-12, atol=1e-12)
+    # The batch members really differ (a batching bug could not hide behind equal rows).
+    assert np.abs(loop[0] - loop[1]).max() > 1e-6
+
+
+def test_jitted_rollout_traces_once_for_new_values():
+    rollout_final(*[SINGLE[k] for k in ORDER])
+    before = TRACES["rollout"]
+    for scale in (1.1, 0.9):
+        p = rover_jax.paper_params(K_F=2.87e4 * scale, C_x=1.5e4 * scale)
+        s = rover_jax.initial_state(p, 0.3 * scale)
+        out = rollout_final(p, SINGLE["terrain"], s, SINGLE["u"] * scale)
+        assert np.all(np.isfinite(np.asarray(out)))
+    assert TRACES["rollout"] == before
+    assert TRACES["rollout"] == 1  # across the whole module: every call had the same shapes
+
+
+def test_float32_agrees_with_float64():
+    f32 = jnp.float32
+    p32 = rover_jax.paper_params(dtype=f32)
+    args32 = (p32, cast_tree(SINGLE["terrain"], f32),
+              cast_tree(rover_jax.initial_state(p32, 0.8), f32), SINGLE["u"].astype(f32))
+    out32 = jax.jit(_final_state)(*args32)
+    out64 = rollout_final(*[SINGLE[k] for k in ORDER])
+    assert out32.dtype == f32
+    scale = np.maximum(np.abs(np.asarray(out64)), 1.0)
+    err = np.max(np.abs(np.asarray(out32, dtype=np.float64) - np.asarray(out64)) / scale)
+    print(f"\nfloat32 vs float64 after {K} steps: max scaled error {err:.1e}")
+    assert err < 2e-5  # measured 2.6e-7 over 50 IMEX steps; float32 epsilon is 6e-8
