@@ -37,10 +37,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="start value of a fitted parameter (default: the preset's)")
     p.add_argument("--terrain", default="flat",
                    help="terrain when a log's metadata has none (flat, sine:A,W, iso8608:C,SEED, file:PATH)")
-    p.add_argument("--dt", type=float, default=2e-3,
-                   help="integration step of the fit [s] (default 2e-3, L-stable IMEX scheme)")
-    p.add_argument("--segment", type=float, default=2.0,
-                   help="multiple-shooting segment length [s] (default 2)")
+    p.add_argument("--dt", type=float, default=1e-3,
+                   help="integration step of the fit [s] (default 1e-3, L-stable IMEX scheme)")
+    p.add_argument("--segment", type=float, default=0.5,
+                   help="multiple-shooting segment length [s] (default 0.5)")
     p.add_argument("--method", default="lm", choices=("lm", "lbfgs"),
                    help="lm: Levenberg-Marquardt (default, faster here); lbfgs: optax Adam then L-BFGS")
     p.add_argument("--max-iter", type=int, default=30)

@@ -55,6 +55,8 @@ def _guess_states(log: Log, starts: np.ndarray, R: tuple[float, float], psi0: fl
         return np.gradient(cols[name], t) if name in cols else None
 
     for k, name in enumerate(STATE_COLUMNS):
+        if name in ("omega_f", "omega_r"):
+            continue
         if name in cols:
             out[:, k] = cols[name][starts]
             continue
@@ -63,11 +65,17 @@ def _guess_states(log: Log, starts: np.ndarray, R: tuple[float, float], psi0: fl
             out[:, k] = deriv(base)[starts]
         elif name == "arm":
             out[:, k] = psi0
-        elif name in ("omega_f", "omega_r"):
-            vx = cols["vx"] if "vx" in cols else (deriv("x") if "x" in cols else np.zeros(n))
-            out[:, k] = vx[starts] / (R[0] if name == "omega_f" else R[1])
-    if "vx" not in cols and "x" not in cols and "omega_r" in cols:
-        out[:, 4] = cols["omega_r"][starts] * R[1]
+    # Wheel spin: rolling without slip at the measured ground speed. A measured spin rate is
+    # a worse first guess: at low speed its noise alone means large slip, where the tyre
+    # force saturates and its gradient vanishes, and the fit can stall there; from zero slip
+    # (the linear tyre range) it moves to the true slip, saturated or not.
+    if "vx" in cols or "x" in cols:
+        speed = out[:, 4]
+        out[:, 8], out[:, 9] = speed / R[0], speed / R[1]
+    else:
+        for k, name in ((8, "omega_f"), (9, "omega_r")):
+            if name in cols:
+                out[:, k] = cols[name][starts]
     return out
 
 
@@ -106,8 +114,11 @@ def build_segments(logs: list[Log], terrains: list, segment_seconds: float, R, p
             samp_c = np.minimum(samp, K)
             yy = y_all[samp_c]
             mm = m_all[samp_c] & real_s[:, None]
-            if j > 0:
-                mm[0] = False  # counted as the previous segment's last sample
+            # Every segment also sees its own first sample (the previous segment's last):
+            # it anchors the segment's initial state to the measurements directly, so no
+            # segment can drift to another solution (a different wheel-slip regime, say)
+            # that only the continuity penalty would argue against. Those S samples count
+            # twice, a weight error below 1% on 100-sample segments.
             n_samples += int(mm.sum())
             rows["t"].append(tt)
             rows["dt"].append(dd)

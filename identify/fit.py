@@ -34,6 +34,8 @@ DEFAULT_FIT = ("K_F", "K_R", "C_F", "C_R", "C_x", "mu")
 # Rough noise level, as a fraction of a channel's spread, for the first pass when the log
 # does not say; the second pass replaces it by the residual RMS.
 _ROUGH_NOISE_FRACTION = 0.02
+# (continuity weight, iteration budget) of the continuation stages before the final one.
+_CONTINUATION = ((0.01, 6), (0.1, 6), (1.0, None))
 
 
 @dataclasses.dataclass
@@ -107,7 +109,7 @@ def _noise_from_meta(logs, channels):
 
 def fit_logs(logs: list[Log], fit: tuple[str, ...] = DEFAULT_FIT, preset: str = "paper",
              overrides: dict | None = None, init: dict | None = None, terrain: str = "flat",
-             dt: float = 1e-3, segment_seconds: float = 2.0, method: str = "lm",
+             dt: float = 1e-3, segment_seconds: float = 0.5, method: str = "lm",
              max_iter: int = 40, holdout: float = 0.0, noise: dict | None = None,
              scheme: str = "imex", progress: Callable | None = None) -> FitResult:
     """Fit `fit` parameters to `logs`; every other parameter stays at preset + overrides."""
@@ -181,9 +183,18 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] = DEFAULT_FIT, preset: str = 
             return out
         raise ParameterError(f"unknown method '{method}' (known: lm, lbfgs)")
 
-    result = solve(x0, free_train, train_rows, max_iter)
-    iterations = result.iterations
-    history = list(result.history)
+    # Continuation on the continuity penalty: with loose links every segment first fits its
+    # own samples (nearly independent short problems, close to linear), and the parameters
+    # move with them; the links are then tightened to their final weight. Straight at full
+    # weight the penalty's narrow valley makes Levenberg-Marquardt crawl.
+    iterations, history = 0, []
+    x_start = x0
+    for weight, iters in _CONTINUATION:
+        problem.continuity_weight = weight
+        result = solve(x_start, free_train, train_rows, iters if weight < 1.0 else max_iter)
+        iterations += result.iterations
+        history += result.history
+        x_start = result.x
     if not noise_known:
         # Second pass: noise levels from the residual RMS of each channel.
         pred = problem.predictions(result.x[:P], result.x[P:].reshape(S, 10))[0]

@@ -14,6 +14,8 @@ rollouts give the whole (P + 10 S)-column Jacobian.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -36,6 +38,47 @@ def _state_from_vector(v) -> State:
 
 def _vector_from_state(s: State):
     return jnp.concatenate([s.q[:4], s.qd])
+
+
+def _params(base: Params, names, ref_values, theta) -> Params:
+    return base.replace(**{n: ref_values[i] * jnp.exp(theta[i]) for i, n in enumerate(names)})
+
+
+def _segment_outputs(theta, states, ref_values, base, terrains, inputs, names, channels,
+                     substeps, scheme):
+    """Model outputs (S, L + 1, C) of every segment and its end state (S, 10)."""
+    params = _params(base, names, ref_values, theta)
+    ref = static_equilibrium(params)
+    law = OpenLoop()
+
+    def one(terrain, inp, x0):
+        s0 = _state_from_vector(x0)
+        first = measurements(params, ref, terrain, law, inp.u[0], s0)
+        end, _, rec = rollout(params, terrain, s0, inp, law=law, substeps=substeps,
+                              scheme=scheme, ref=ref)
+        pred = jnp.stack([jnp.concatenate([first[c][None], rec[c]]) for c in channels], -1)
+        return pred, _vector_from_state(end)
+
+    return jax.vmap(one)(terrains, inputs, states)
+
+
+_STATIC = ("names", "channels", "substeps", "scheme")
+# Module-level jits, so every Problem of the same shapes (a refit, a bootstrap, a test)
+# reuses one compiled program.
+_outputs_jit = jax.jit(_segment_outputs, static_argnames=_STATIC)
+
+
+@functools.partial(jax.jit, static_argnames=_STATIC)
+def _tangents_jit(theta, states, ref_values, base, terrains, inputs, names, channels,
+                  substeps, scheme):
+    P, S = theta.shape[0], states.shape[0]
+    d_theta = jnp.concatenate([jnp.eye(P), jnp.zeros((10, P))])
+    d_states = jnp.concatenate([jnp.zeros((P, S, 10)),
+                                jnp.broadcast_to(jnp.eye(10)[:, None, :], (10, S, 10))])
+    f = lambda th, st: _segment_outputs(th, st, ref_values, base, terrains, inputs, names,
+                                        channels, substeps, scheme)
+    primal, tangents = jax.vmap(lambda a, b: jax.jvp(f, (theta, states), (a, b)))(d_theta, d_states)
+    return jax.tree_util.tree_map(lambda a: a[0], primal), tangents
 
 
 class Problem:
@@ -61,50 +104,32 @@ class Problem:
         self._terrains = jax.tree_util.tree_map(lambda a: a[segments.terrain_index], terrains)
         self._inputs = Inputs(t=jnp.asarray(segments.t), dt=jnp.asarray(segments.dt),
                               u=jnp.asarray(segments.u))
-        self._outputs = jax.jit(self._segment_outputs)
-        self._jvps = jax.jit(self._tangent_outputs)
+        self._static = dict(names=self.names, channels=tuple(segments.channels),
+                            substeps=self.substeps, scheme=self.scheme)
         self._compiled_jvps = False
+
+    def _args(self, theta, states):
+        return (jnp.asarray(theta), jnp.asarray(states), jnp.asarray(self.ref_values),
+                self.base, self._terrains, self._inputs)
+
+    def _outputs(self, theta, states):
+        return _outputs_jit(*self._args(theta, states), **self._static)
+
+    def _jvps(self, theta, states):
+        return _tangents_jit(*self._args(theta, states), **self._static)
+
+    def _segment_outputs(self, theta, states):
+        return _segment_outputs(*self._args(theta, states), **self._static)
 
     # -- parameters ------------------------------------------------------------------------
     def params(self, theta) -> Params:
-        values = {n: jnp.asarray(r) * jnp.exp(theta[i]) for i, (n, r)
-                  in enumerate(zip(self.names, self.ref_values))}
-        return self.base.replace(**values)
+        return _params(self.base, self.names, jnp.asarray(self.ref_values), theta)
 
     def values(self, theta) -> np.ndarray:
         return self.ref_values * np.exp(np.asarray(theta))
 
     def theta_of(self, values) -> np.ndarray:
         return np.log(np.asarray(values, dtype=float) / self.ref_values)
-
-    # -- model outputs ---------------------------------------------------------------------
-    def _segment_outputs(self, theta, states):
-        params = self.params(theta)
-        ref = static_equilibrium(params)
-        channels = self.seg.channels
-        law = OpenLoop()
-
-        def one(terrain, inputs, x0):
-            s0 = _state_from_vector(x0)
-            first = measurements(params, ref, terrain, law, inputs.u[0], s0)
-            end, _, rec = rollout(params, terrain, s0, inputs, law=law,
-                                  substeps=self.substeps, scheme=self.scheme, ref=ref)
-            pred = jnp.stack([jnp.concatenate([first[c][None], rec[c]]) for c in channels], -1)
-            return pred, _vector_from_state(end)
-
-        return jax.vmap(one)(self._terrains, self._inputs, states)
-
-    def _tangent_outputs(self, theta, states):
-        P = self.P
-        d_theta = jnp.concatenate([jnp.eye(P), jnp.zeros((10, P))])
-        d_states = jnp.concatenate([jnp.zeros((P, self.S, 10)),
-                                    jnp.broadcast_to(jnp.eye(10)[:, None, :], (10, self.S, 10))])
-
-        def tangent(dt_, ds_):
-            return jax.jvp(self._segment_outputs, (theta, states), (dt_, ds_))
-
-        primal, tangents = jax.vmap(tangent)(d_theta, d_states)
-        return jax.tree_util.tree_map(lambda a: a[0], primal), tangents
 
     # -- residuals -------------------------------------------------------------------------
     def _weights(self):

@@ -12,7 +12,11 @@ import dataclasses
 import time
 from typing import Callable
 
+import os
+
 import numpy as np
+
+_DEBUG = bool(os.environ.get("ROVER_JAX_LM_DEBUG"))
 
 
 @dataclasses.dataclass
@@ -95,6 +99,8 @@ def levenberg_marquardt(residual_and_jacobian: Callable, residual: Callable | No
         history.append((it, cost, time.perf_counter() - start))
         if progress is not None:
             progress(it, cost)
+        if _DEBUG:
+            print(f"    lm: rho={rho:.3f} lambda={lam:.3g} |step|={np.linalg.norm(step):.3g}")
         if abs(x_prev_cost - cost) <= ftol * max(cost, 1e-300):
             converged, message = True, "relative cost change below ftol"
             break

@@ -14,3 +14,8 @@ from .statics import static_equilibrium as static_equilibrium
 from .terrain import Terrain as Terrain, parse_terrain_spec as parse_terrain_spec
 
 __version__ = "0.1.0"
+from .controller import (ControllerConfig as ControllerConfig, Gains as Gains,
+                         closed_loop_rollout as closed_loop_rollout,
+                         diagonal_gains as diagonal_gains, paper_gains as paper_gains,
+                         tracking_loss as tracking_loss)
+from . import trajectories as trajectories

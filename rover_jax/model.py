@@ -29,6 +29,8 @@ from .tyre import longitudinal_force
 # and pitch (0.03 on a steep sine at 0.1 rad pitch), so six iterations are exact to
 # rounding, and Jacobians from the implicit function theorem match the positions.
 _STRUT_ITERATIONS = 6
+# Grid reads that place the expansion point of the terrain at each contact (local_terrain).
+_CONTACT_ITERATIONS = 4
 # Scale [N] of the smooth max(., 0) on the normal load: gradients stay finite at lift-off and
 # the load is changed by at most eps^2/(4 F_z), 2e-4 N at 1 kN.
 _LIFTOFF_EPS = 1.0
@@ -65,20 +67,24 @@ def _attach_points(params: Params, ref: StaticRef, qb):
 
 
 def local_terrain(params: Params, ref: StaticRef, terrain: Terrain, qb):
-    """Taylor coefficients (x_c, h, h', h'') of the terrain near each wheel's contact, (2,) each.
+    """Taylor coefficients (x_c, h, h', h'') of the terrain at each wheel's contact, (2,) each.
 
     The contact abscissa x_c is found on the primal values only (it is an expansion point,
-    not a model quantity); the kinematics then use the quadratic about it, which has the
-    terrain's exact value, slope and curvature there, so positions, Jacobians and the
-    velocity-product terms are exact while the grid is read twice per wheel instead of once
-    for every fixed-point iteration of every derivative pass.
+    not a model quantity), by the strut fixed-point iteration on the true terrain: each
+    iteration shrinks the gap to the contact by |h' tan a| (~0.03 at most), so after
+    _CONTACT_ITERATIONS the gap is below 1e-8 m. The kinematics then use the quadratic about
+    x_c, which has the terrain's value, slope and curvature at the contact to that
+    precision, so positions, Jacobians and velocity-product terms are exact, while every
+    derivative pass reuses the same few grid reads.
     """
     A_x, A_z, a = _attach_points(params, ref, jax.lax.stop_gradient(qb))
     A_x, A_z, a = jax.lax.stop_gradient((A_x, A_z, a))
     R = jax.lax.stop_gradient(radii(params))
-    h_at = jax.vmap(lambda x: height(terrain, x))(A_x)
-    l0 = (A_z - R - h_at) / jnp.cos(a)
-    x_c = jax.lax.stop_gradient(A_x + l0 * jnp.sin(a))
+    h_at = jax.vmap(lambda x: height(terrain, x))
+    l = (A_z - R - h_at(A_x)) / jnp.cos(a)
+    for _ in range(_CONTACT_ITERATIONS):
+        l = (A_z - R - h_at(A_x + l * jnp.sin(a))) / jnp.cos(a)
+    x_c = jax.lax.stop_gradient(A_x + l * jnp.sin(a))
     h, h1, h2 = jax.vmap(lambda x: height_taylor(terrain, x))(x_c)
     return x_c, h, h1, h2
 
