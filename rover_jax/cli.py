@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 import traceback
 
@@ -87,6 +88,23 @@ def _one_line(message: str) -> str:
     return " ".join(str(message).split()) or "bad input"
 
 
+def enable_compilation_cache() -> None:
+    """Keep compiled XLA programs on disk (ROVER_JAX_CACHE, default ~/.cache/rover-jax/xla;
+    ROVER_JAX_CACHE=0 turns it off): the rollouts and their Jacobians take tens of seconds
+    to compile on a small machine, and a second run with the same shapes then skips that."""
+    import jax
+
+    where = os.environ.get("ROVER_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache",
+                                                            "rover-jax", "xla"))
+    if where in ("0", ""):
+        return
+    try:
+        jax.config.update("jax_compilation_cache_dir", where)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+    except Exception:  # noqa: BLE001 - a cache is an optimisation, never a failure
+        pass
+
+
 def main(argv=None) -> int:
     """Run the command line; returns the exit status (the console script exits with it)."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -100,6 +118,7 @@ def main(argv=None) -> int:
         parser.print_help(sys.stderr)
         return 2
     bad_input = _bad_input_errors()
+    enable_compilation_cache()
     try:
         status = run(args)
     except bad_input as err:

@@ -55,11 +55,12 @@ wheel torque = drive + chirp + steps, on each wheel:
   steps: front 10, rear 30 times a level alternating +1, -0.6, held 0.4-1.2 s at random
          (seeded by --seed, independently per wheel): positive on average, so the rover
          rolls forward, some 5-10 m over 10 s;
-  bursts: every 4 s from t = 2.5 s, a 0.3 s burst (raised-cosine edges) of 150 front and
-         420 rear, alternately driving and braking: about 1.4 times the friction limit
-         mu F_z R with the preset, so the wheels spin up or lock and the tyres saturate
-         briefly (what makes mu identifiable); between bursts peak |torque| is <= 29 front
-         and <= 87 rear, tractions well inside the Dugoff linear range.
+  bursts: every 4 s from t = 2.5 s, a 0.3 s burst (raised-cosine edges) of 130 front and
+         360 rear, alternately driving (x 1) and braking (x -0.55): driving at about 1.2
+         times the friction limit mu F_z R of the preset, so the wheels spin up and the tyres
+         saturate briefly (what makes mu identifiable); braking stays inside the limit, so
+         no wheel locks or spins backwards. Between bursts peak |torque| is <= 29 front and
+         <= 87 rear, tractions well inside the Dugoff linear range.
 arm: the servo tracks psi0 + 0.25 sin(2 pi 0.3 t) + 0.12 sin(2 pi 1.1 t) rad, faded in over
   the first 0.5 s."""
 
@@ -192,9 +193,9 @@ def excitation(t: np.ndarray, duration: float, seed: int) -> np.ndarray:
     for k, t0 in enumerate(np.arange(2.5, D, 4.0)):
         u = np.clip((t - t0) / 0.3, 0.0, 1.0)
         window = np.where((u > 0) & (u < 1), np.sin(np.pi * u) ** 0.25, 0.0)
-        burst += (1.0 if k % 2 == 0 else -1.0) * window
-    T_F = 4.0 * drive + 15.0 * up + 10.0 * steps[0] + 150.0 * burst
-    T_R = 12.0 * drive + 45.0 * down + 30.0 * steps[1] + 420.0 * burst
+        burst += (1.0 if k % 2 == 0 else -0.55) * window
+    T_F = 4.0 * drive + 15.0 * up + 10.0 * steps[0] + 130.0 * burst
+    T_R = 12.0 * drive + 45.0 * down + 30.0 * steps[1] + 360.0 * burst
     fade = 0.5 - 0.5 * np.cos(np.pi * np.clip(t / 0.5, 0.0, 1.0))
     arm = fade * (0.25 * np.sin(2 * np.pi * 0.3 * t) + 0.12 * np.sin(2 * np.pi * 1.1 * t))
     return np.stack([T_F, T_R, arm], axis=1)

@@ -1,0 +1,126 @@
+"""Batched closed-loop evaluation: one jitted, vmapped rollout over (gains, params, terrain),
+sharded over the local devices.
+
+Every leaf of the three pytrees carries the batch axis, so the same compiled function serves
+tuning's validation (one gain set broadcast), a sweep (many gain sets, one parameter set) and
+Monte Carlo (one gain set, many parameter sets). Sharding follows the jax.sharding recipe:
+a 1-D Mesh over all local devices named "batch", the inputs `device_put` with
+NamedSharding(mesh, P("batch")), and jit partitions the vmapped computation; the batch is
+padded to a multiple of the device count (padding repeats the first sample and is cut off).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from rover_jax import controller as C
+from rover_jax.params import Params
+
+from .objective import ObjectiveConfig, rollout_metrics
+from .scenarios import Scenario
+
+DTYPE = jnp.float32
+
+
+def enable_compilation_cache(path: str | None = None) -> str:
+    """Persistent XLA cache (a closed-loop gradient compiles in about a minute on 2 cores);
+    ROVER_JAX_CACHE or ~/.cache/rover_jax/xla by default."""
+    path = path or os.environ.get("ROVER_JAX_CACHE") or os.path.expanduser("~/.cache/rover_jax/xla")
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return path
+
+
+def controller_config(dtype=DTYPE) -> C.ControllerConfig:
+    return C.ControllerConfig(T_max=jnp.asarray(C.DEFAULT_T_MAX, dtype),
+                              friction_use=jnp.asarray(0.9, dtype),
+                              split_damping=jnp.asarray(1.0, dtype))
+
+
+def cast(tree, dtype=None):
+    """Leaves as `dtype` (default: the module's DTYPE, read at call time so a float64 study
+    can set tune.batch.DTYPE = jnp.float64 with x64 enabled)."""
+    dtype = dtype or DTYPE
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), tree)
+
+
+def broadcast(tree, n: int):
+    """Repeat an unbatched pytree n times along a new leading axis."""
+    return jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + jnp.shape(a)), tree)
+
+
+def batch_size(tree) -> int:
+    return int(jax.tree_util.tree_leaves(tree)[0].shape[0])
+
+
+def take(tree, idx):
+    return jax.tree_util.tree_map(lambda a: a[idx], tree)
+
+
+def one_rollout(scenario: Scenario, cfg: ObjectiveConfig, gains: C.Gains, params: Params,
+                terrain, keep_x: bool = False) -> dict:
+    """Metrics of one closed-loop rollout (and its task records x, x_d if keep_x). The desired
+    motion starts at the rover's own rest task, so a parameter sample starts without error."""
+    config = controller_config(params.m0.dtype)
+    traj = scenario.trajectory(params, params.m0.dtype)
+    res = C.closed_loop_rollout(params, gains, terrain, traj, scenario.duration, scenario.dt,
+                                config=config, record_every=scenario.record_every)
+    out = rollout_metrics(res, config.T_max, scenario.duration, cfg)
+    if keep_x:
+        out["x"], out["x_d"] = res.records["x"], res.records["x_d"]
+    return out
+
+
+@functools.lru_cache(maxsize=None)
+def _batched(scenario: Scenario, cfg: ObjectiveConfig, keep_x: bool):
+    one = functools.partial(one_rollout, scenario, cfg, keep_x=keep_x)
+    return jax.jit(jax.vmap(one))
+
+
+def mesh(devices=None) -> Mesh:
+    devices = jax.local_devices() if devices is None else devices
+    return Mesh(np.asarray(devices), ("batch",))
+
+
+def shard(tree, mesh_: Mesh):
+    """device_put every leaf with its leading (batch) axis split over the mesh."""
+    sharding = NamedSharding(mesh_, PartitionSpec("batch"))
+    return jax.device_put(tree, sharding)
+
+
+def _pad(tree, n_to: int):
+    n = batch_size(tree)
+    if n == n_to:
+        return tree
+    idx = np.concatenate([np.arange(n), np.zeros(n_to - n, int)])
+    return take(tree, idx)
+
+
+def evaluate(scenario: Scenario, gains, params, terrain, *, cfg: ObjectiveConfig = ObjectiveConfig(),
+             keep_x: bool = True, sharded: bool | None = None) -> dict:
+    """Per-rollout metrics (NumPy, leading batch axis) of a batch. gains and params may be
+    unbatched (broadcast to the terrain batch). sharded: split over the local devices
+    (default: when there is more than one). keep_x: return the task records x, x_d too
+    (on by default, so tune, sweep and montecarlo share one compiled function)."""
+    n = batch_size(terrain)
+    leaves = lambda t: jax.tree_util.tree_leaves(t)[0]
+    if jnp.ndim(leaves(gains)) == jnp.ndim(C.paper_gains().M_des) and jnp.ndim(gains.K_F) == 1:
+        gains = broadcast(gains, n)
+    if jnp.ndim(params.m0) == 0:
+        params = broadcast(params, n)
+    args = (cast(gains), cast(params), cast(terrain))
+    devices = jax.local_devices()
+    sharded = len(devices) > 1 if sharded is None else sharded
+    if sharded:
+        m = mesh(devices)
+        padded = -(-n // len(devices)) * len(devices)
+        args = shard(tuple(_pad(a, padded) for a in args), m)
+    out = _batched(scenario, cfg, keep_x)(*args)
+    return {k: np.asarray(v)[:n] for k, v in out.items()}

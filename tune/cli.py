@@ -1,0 +1,231 @@
+"""`rover-jax tune`, `rover-jax sweep`, `rover-jax montecarlo` (one module, three subcommands;
+each subparser carries its own `_run`, which rover_jax.cli dispatches on)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+from rover_jax.cli import UsageError
+
+
+def _common(p: argparse.ArgumentParser, gains: bool = True) -> None:
+    p.add_argument("--scenario", default="short", help="scenario preset: short (2 s) or paper (10 s)")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="override the duration")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="override nominal rover parameters (MODEL.md symbols)")
+    if gains:
+        p.add_argument("--gains", default=None, metavar="FILE",
+                       help="gains JSON (written by tune); default: the paper's gains")
+    p.add_argument("--seed", type=int, default=0, help="seed of the terrain (and parameter) samples")
+    p.add_argument("--json", metavar="FILE", help="write the results as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--no-cache", action="store_true", help="no persistent compilation cache")
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("tune", help="tune the controller gains over a terrain batch",
+                              description="Gradient-based tuning (adam, log-space gains) of M_des, "
+                              "K_d, K_p, K_F through vmapped closed-loop rollouts.")
+    _common(p, gains=False)
+    p.add_argument("--init", default=None, metavar="FILE", help="starting gains (default: paper)")
+    p.add_argument("--train", type=int, default=8, metavar="N", help="training terrains")
+    p.add_argument("--val", type=int, default=16, metavar="N", help="held-out validation terrains")
+    p.add_argument("--steps", type=int, default=10, help="adam steps")
+    p.add_argument("--lr", type=float, default=0.1, help="adam learning rate (log-gain units)")
+    p.add_argument("--risk", choices=("mean", "cvar"), default="mean", help="training risk")
+    p.add_argument("--level", type=float, default=0.9, help="CVaR level")
+    p.add_argument("--full", action="store_true", help="full SPD matrices (log-Cholesky), not diagonal")
+    p.add_argument("--out", default="gains.json", metavar="FILE", help="tuned gains JSON")
+    p.add_argument("--report", default=None, metavar="DIR",
+                   help="folder for table.txt, table.json and learning_curve.png (default: beside --out)")
+    p.set_defaults(_run=run_tune)
+
+    p = subparsers.add_parser("sweep", help="grid of one or two gains, one vmapped batch")
+    _common(p)
+    p.add_argument("--x", required=True, metavar="NAME:COORD=LO:HI:N", help="first axis, e.g. K_p:X=50:2000:6")
+    p.add_argument("--y", default=None, metavar="NAME:COORD=LO:HI:N", help="second axis, e.g. K_d:X=5:100:6")
+    p.add_argument("--linear", action="store_true", help="linear spacing (default geometric)")
+    p.add_argument("--terrains", type=int, default=4, metavar="N", help="terrains per grid point")
+    p.add_argument("--plot", default=None, metavar="FILE.png", help="heat map (line plot for one axis)")
+    p.set_defaults(_run=run_sweep)
+
+    p = subparsers.add_parser("montecarlo", help="robustness under parameter and terrain uncertainty")
+    _common(p)
+    p.add_argument("--n", type=int, default=256, help="number of samples")
+    p.add_argument("--chunk", type=int, default=256, help="samples per chunk (one compiled batch)")
+    p.add_argument("--vary", default="", metavar="SPEC",
+                   help="NAME=LO:HI (absolute) or NAME=xLO:HI (factor on the nominal), comma-separated")
+    p.add_argument("--out", required=True, metavar="DIR", help="chunk folder; rerun to resume")
+    p.add_argument("--max-chunks", type=int, default=None, help="stop after computing this many chunks")
+    p.add_argument("--level", type=float, default=0.9, help="CVaR level")
+    p.set_defaults(_run=run_montecarlo)
+
+
+def run(args) -> int:
+    """Dispatch on the subcommand (the subparsers also set `_run` themselves)."""
+    return {"tune": run_tune, "sweep": run_sweep, "montecarlo": run_montecarlo}[args.command](args)
+
+
+# ------------------------------------------------------------------------------ helpers
+
+
+def _setup(args):
+    from rover_jax.params import paper_params, parse_assignments
+
+    from . import batch, scenarios
+
+    if not args.no_cache:
+        batch.enable_compilation_cache()
+    try:
+        scenario = scenarios.get_scenario(args.scenario, duration=args.duration)
+    except KeyError as err:
+        raise UsageError(str(err.args[0])) from None
+    if scenario.duration <= 0 or scenario.steps % scenario.record_every:
+        raise UsageError(f"--duration must be a positive multiple of {scenario.record_every * scenario.dt} s")
+    params = paper_params(dtype=batch.DTYPE, **parse_assignments(args.set))
+    say = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
+    return scenario, params, say
+
+
+def _write_json(path, data) -> None:
+    if path:
+        with open(path, "w") as fh:
+            json.dump(data, fh, indent=2, default=lambda o: np.asarray(o).tolist())
+            fh.write("\n")
+
+
+def _positive(name, v):
+    if v <= 0:
+        raise UsageError(f"{name} must be positive, got {v}")
+
+
+# ------------------------------------------------------------------------------ tune
+
+
+def run_tune(args) -> int:
+    from . import gains_io, report, scenarios, transforms
+    from .tuning import tune_gains
+
+    scenario, params, say = _setup(args)
+    for name in ("train", "val", "steps"):
+        _positive(f"--{name}", getattr(args, name))
+    _positive("--lr", args.lr)
+    if not 0 < args.level < 1:
+        raise UsageError("--level must be in (0, 1)")
+    gains0 = gains_io.load_gains(args.init)
+    # training and validation come from different seed streams: held out by construction
+    train = scenarios.terrain_batch(scenario.terrain, 2 * args.seed, args.train)
+    val = scenarios.terrain_batch(scenario.terrain, 2 * args.seed + 1, args.val)
+    say(f"tune: {args.train} training / {args.val} validation terrains, {scenario.duration} s at "
+        f"dt {scenario.dt}, {'full' if args.full else 'diagonal'} gains, risk {args.risk}")
+    t0 = time.perf_counter()
+    res = tune_gains(scenario, params, gains0, train, val, steps=args.steps, learning_rate=args.lr,
+                     mode="full" if args.full else "diagonal", risk=args.risk, level=args.level,
+                     progress=say)
+    wall = time.perf_counter() - t0
+    table, numbers = report.before_after_table(res.before, res.after, args.level,
+                                               names=("initial" if args.init else "paper", "tuned"))
+    print(table)
+    b, a = numbers[list(numbers)[0]]["objective"]["mean"], numbers["tuned"]["objective"]["mean"]
+    print(f"validation mean objective {b:.4g} -> {a:.4g} ({100 * (1 - a / b):.1f}% lower), "
+          f"best step {res.best_step}, {wall:.1f} s")
+    meta = {"scenario": scenario.name, "duration": scenario.duration, "steps": args.steps,
+            "lr": args.lr, "risk": args.risk, "mode": "full" if args.full else "diagonal",
+            "train": args.train, "val": args.val, "seed": args.seed,
+            "validation_mean_before": b, "validation_mean_after": a,
+            "positive_definite": transforms.is_positive(res.gains)}
+    gains_io.save_gains(args.out, res.gains, meta)
+    rep = args.report or (os.path.dirname(os.path.abspath(args.out)))
+    os.makedirs(rep, exist_ok=True)
+    with open(os.path.join(rep, "table.txt"), "w") as fh:
+        fh.write(table + "\n")
+    _write_json(os.path.join(rep, "table.json"), {"validation": numbers, "history": res.history})
+    report.learning_curve(os.path.join(rep, "learning_curve.png"), res.history, b, a)
+    _write_json(args.json, {"validation": numbers, "history": res.history, "wall_s": wall,
+                            "gains": gains_io.gains_to_dict(res.gains, meta)})
+    say(f"wrote {args.out}, {rep}/table.txt, {rep}/learning_curve.png")
+    return 0
+
+
+# ------------------------------------------------------------------------------ sweep
+
+
+def run_sweep(args) -> int:
+    from . import gains_io, report, scenarios
+    from .sweep import parse_axis, run_sweep as sweep
+
+    scenario, params, say = _setup(args)
+    _positive("--terrains", args.terrains)
+    axes = [parse_axis(args.x, args.linear)] + ([parse_axis(args.y, args.linear)] if args.y else [])
+    gains = gains_io.load_gains(args.gains)
+    terrain = scenarios.terrain_batch(scenario.terrain, args.seed, args.terrains)
+    n = int(np.prod([len(a.values) for a in axes])) * args.terrains
+    say(f"sweep: {n} rollouts of {scenario.duration} s in one batch")
+    t0 = time.perf_counter()
+    out = sweep(scenario, gains, params, terrain, axes)
+    wall = time.perf_counter() - t0
+    J, F = np.atleast_2d(out["mean_objective"]), np.atleast_2d(out["failures"])
+    if len(axes) == 1:
+        J, F = J.T, F.T
+    xs = axes[0].values
+    ys = axes[1].values if len(axes) > 1 else [None]
+    head = f"{axes[0].label:>12}" + ("" if len(axes) == 1 else "".join(f"{axes[1].label}={y:<9.4g}" for y in ys))
+    print(head if len(axes) > 1 else f"{axes[0].label:>12}{'mean objective':>16}{'failures':>10}")
+    for i, x in enumerate(xs):
+        if len(axes) == 1:
+            print(f"{x:>12.4g}{J[i, 0]:>16.4g}{int(F[i, 0]):>10d}")
+        else:
+            print(f"{x:>12.4g}" + "".join(f"{J[i, j]:>10.4g}{'F' + str(int(F[i, j])) if F[i, j] else '':<4}"
+                                         for j in range(len(ys))))
+    print(f"best: {out['best']}  ({n} rollouts, {wall:.1f} s)")
+    if args.plot:
+        if len(axes) == 1:
+            report.sweep_line(args.plot, xs, J[:, 0], axes[0].label)
+        else:
+            report.heat_map(args.plot, axes[1].values, xs, J, axes[1].label, axes[0].label, F)
+    _write_json(args.json, dict(out, wall_s=wall))
+    return 0
+
+
+# ------------------------------------------------------------------------------ montecarlo
+
+
+def run_montecarlo(args) -> int:
+    from . import gains_io, montecarlo as MC, report
+
+    scenario, params, say = _setup(args)
+    _positive("--n", args.n)
+    _positive("--chunk", args.chunk)
+    vary = MC.parse_vary(args.vary)
+    gains = gains_io.load_gains(args.gains)
+    timing = MC.run_chunks(scenario, gains, params, vary, n=args.n, seed=args.seed,
+                           out_dir=args.out, chunk=args.chunk, max_chunks=args.max_chunks,
+                           progress=say)
+    if timing["computed"]:
+        say(f"computed {timing['computed']} chunk(s) in {timing['wall_s']:.1f} s, "
+            f"{timing['rover_steps_per_s']:.3g} rover-steps/s")
+    if not timing["complete"]:
+        print(f"stopped after {timing['computed']} new chunk(s); "
+              f"{timing['computed'] + timing['skipped']}/{timing['chunks']} done; rerun to resume")
+        _write_json(args.json, {"timing": timing})
+        return 0
+    res = MC.analyse(MC.load(args.out), scenario, args.level)
+    s = res["summary"]
+    o = s["objective"]
+    print(f"{s['n']} samples: failures {s['failures']}, lifted {s['lifted']}; objective mean "
+          f"{o['mean']:.4g} p50 {o['p50']:.4g} p95 {o['p95']:.4g} CVaR{args.level:g} {o['cvar']:.4g}")
+    for name, e in s["e_rms"].items():
+        if e:
+            print(f"  rms error {name}: p50 {e['p50']:.3g}  p95 {e['p95']:.3g}")
+    if res["bands"]:
+        report.bands_figure(os.path.join(args.out, "bands.png"), res["t"], res["bands"], MC.QUANTILES)
+    report.histograms(os.path.join(args.out, "metrics.png"), MC.load(args.out))
+    _write_json(args.json, {"summary": s, "timing": timing, "quantiles": list(MC.QUANTILES),
+                            "t": res["t"], "bands": res["bands"]})
+    return 0

@@ -1,0 +1,176 @@
+"""Monte Carlo robustness: N samples of parameter uncertainty and terrain for one gain set,
+run in chunks that are written to disk as they finish, resumable.
+
+Sample i of seed s draws its parameters from np.random.default_rng([s, i, PARAM_STREAM]) and
+its terrain from default_rng([s, i, TERRAIN_STREAM]); nothing depends on the chunk it falls
+in. Every chunk is evaluated at the full chunk size (the last one is padded), so every
+chunk runs the same compiled function and sample i always sits in the same lane: a rerun,
+a resumed run and an uninterrupted run give the same bits.
+
+--vary syntax (comma-separated, names are Params fields, MODEL.md symbols):
+    NAME=LO:HI      absolute: uniform in [LO, HI]                 e.g. mu=0.6:0.9
+    NAME=xLO:HI     relative: nominal times a uniform factor      e.g. K_F=x0.8:1.2
+Derived values (J_wF = m_w R_F^2 / 2, ...) are not recomputed when their inputs vary; vary
+them explicitly. Note K_F/K_R here are the strut stiffnesses, not the force-loop gain.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import glob
+import hashlib
+import json
+import math
+import os
+import time
+from typing import Callable
+
+import jax.numpy as jnp
+import numpy as np
+
+from rover_jax.cli import UsageError
+from rover_jax.params import PARAM_NAMES, Params, to_dict
+
+from .batch import DTYPE, evaluate
+from .gains_io import gains_to_dict
+from .objective import ObjectiveConfig, summarize
+from .scenarios import PARAM_STREAM, Scenario, terrain_batch
+
+QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
+TASK = ("X", "theta", "z_ee")
+
+
+def parse_vary(text: str | None) -> dict:
+    """{name: (mode, lo, hi)} with mode 'abs' or 'rel'; raises UsageError."""
+    out = {}
+    for part in (text or "").split(","):
+        part = part.strip()
+        if not part:
+            continue
+        name, eq, rng = part.partition("=")
+        name = name.strip()
+        if not eq or ":" not in rng:
+            raise UsageError(f"--vary expects NAME=LO:HI or NAME=xLO:HI, got '{part}'")
+        if name not in PARAM_NAMES:
+            raise UsageError(f"--vary: unknown parameter '{name}' (known: {', '.join(PARAM_NAMES)})")
+        rng = rng.strip()
+        mode = "rel" if rng[:1] in "xX" else "abs"
+        lo_s, _, hi_s = (rng[1:] if mode == "rel" else rng).partition(":")
+        try:
+            lo, hi = float(lo_s), float(hi_s)
+        except ValueError:
+            raise UsageError(f"--vary {name}: '{rng}' is not LO:HI") from None
+        if not (math.isfinite(lo) and math.isfinite(hi)) or hi < lo:
+            raise UsageError(f"--vary {name}: need finite LO <= HI, got {lo}:{hi}")
+        out[name] = (mode, lo, hi)
+    return out
+
+
+def sample_params(nominal: Params, vary: dict, seed: int, indices) -> Params:
+    """A batched Params (len(indices),) of the samples `indices` of stream `seed`."""
+    base = to_dict(nominal)
+    cols = {k: np.full(len(indices), v) for k, v in base.items()}
+    for j, i in enumerate(indices):
+        rng = np.random.default_rng([int(seed), int(i), PARAM_STREAM])
+        for name in sorted(vary):  # a fixed order: the same draws whatever the dict order
+            mode, lo, hi = vary[name]
+            u = rng.uniform(lo, hi)
+            cols[name][j] = base[name] * u if mode == "rel" else u
+    bad = [k for k in vary if np.any(cols[k] <= 0) and k != "psi0"]
+    if bad:
+        raise UsageError(f"--vary gives non-positive values of {', '.join(bad)}")
+    return Params(**{k: jnp.asarray(cols[k], DTYPE) for k in PARAM_NAMES})
+
+
+def _settings(scenario, gains, nominal, vary, n, seed, chunk, cfg) -> dict:
+    return {"n": int(n), "seed": int(seed), "chunk": int(chunk),
+            "vary": {k: list(v) for k, v in sorted(vary.items())},
+            "scenario": json.loads(json.dumps(dataclasses.asdict(scenario))),
+            "gains": {k: v for k, v in gains_to_dict(gains).items() if k != "meta"},
+            "params": to_dict(nominal), "objective": list(cfg)}
+
+
+def _fingerprint(settings: dict) -> str:
+    return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _save_npz(path: str, **arrays) -> None:
+    tmp = path + ".tmp.npz"
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)  # a killed run leaves no half-written chunk behind
+
+
+def run_chunks(scenario: Scenario, gains, nominal: Params, vary: dict, *, n: int, seed: int,
+               out_dir: str, chunk: int = 256, cfg: ObjectiveConfig = ObjectiveConfig(),
+               max_chunks: int | None = None, progress: Callable[[str], None] | None = None) -> dict:
+    """Compute the missing chunks (at most max_chunks of them). Returns timing of this call:
+    {computed, skipped, wall_s, rover_steps_per_s}."""
+    if n < 1 or chunk < 1:
+        raise UsageError("--n and --chunk must be positive")
+    os.makedirs(out_dir, exist_ok=True)
+    settings = _settings(scenario, gains, nominal, vary, n, seed, chunk, cfg)
+    manifest = os.path.join(out_dir, "manifest.json")
+    fp = _fingerprint(settings)
+    if os.path.exists(manifest):
+        with open(manifest) as fh:
+            old = json.load(fh)
+        if old.get("fingerprint") != fp:
+            raise UsageError(f"{out_dir} holds a Monte Carlo run with other settings "
+                             "(seed, n, chunk, vary, gains or scenario); use another --out")
+    else:
+        with open(manifest + ".tmp", "w") as fh:
+            json.dump({"fingerprint": fp, "settings": settings}, fh, indent=1)
+        os.replace(manifest + ".tmp", manifest)
+    n_chunks = -(-n // chunk)
+    computed = skipped = 0
+    t0 = time.perf_counter()
+    for c in range(n_chunks):
+        path = os.path.join(out_dir, f"chunk_{c:05d}.npz")
+        if os.path.exists(path):
+            skipped += 1
+            continue
+        if max_chunks is not None and computed >= max_chunks:
+            break
+        idx = np.arange(c * chunk, min(n, (c + 1) * chunk))
+        lanes = np.arange(c * chunk, (c + 1) * chunk)  # padded: same shape for every chunk
+        params = sample_params(nominal, vary, seed, lanes)
+        terrain = terrain_batch(scenario.terrain, seed, lanes)
+        tc = time.perf_counter()
+        m = evaluate(scenario, gains, params, terrain, cfg=cfg, keep_x=True)
+        m = {k: v[: idx.size] for k, v in m.items()}
+        _save_npz(path, index=idx, **m)
+        computed += 1
+        if progress:
+            progress(f"chunk {c + 1}/{n_chunks}: samples {idx[0]}-{idx[-1]}, "
+                     f"{int(m['failed'].sum())} failed, {time.perf_counter() - tc:.1f} s")
+    wall = time.perf_counter() - t0
+    steps = computed * chunk * scenario.steps
+    return {"computed": computed, "skipped": skipped, "chunks": n_chunks, "wall_s": wall,
+            "rover_steps_per_s": steps / wall if computed else None,
+            "complete": computed + skipped == n_chunks}
+
+
+def load(out_dir: str) -> dict:
+    """All finished chunks, concatenated in sample order."""
+    files = sorted(glob.glob(os.path.join(out_dir, "chunk_*.npz")))
+    if not files:
+        raise UsageError(f"{out_dir}: no finished chunks")
+    parts = [dict(np.load(f)) for f in files]
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def analyse(data: dict, scenario: Scenario, level: float = 0.9) -> dict:
+    """Summary: aggregates of every metric, failure counts, quantile bands of the task error."""
+    summary = summarize(data, level)
+    ok = ~data["failed"]
+    err = data["x_d"] - data["x"]  # (n, K, 3)
+    t = (np.arange(err.shape[1]) + 1) * scenario.record_every * scenario.dt
+    bands = {}
+    if ok.any():
+        q = np.quantile(err[ok], QUANTILES, axis=0)  # (nq, K, 3)
+        bands = {name: q[:, :, i] for i, name in enumerate(TASK)}
+    summary["e_rms"] = {name: {"p50": float(np.quantile(data["e_rms"][ok, i], 0.5)),
+                               "p95": float(np.quantile(data["e_rms"][ok, i], 0.95))}
+                        if ok.any() else None for i, name in enumerate(TASK)}
+    summary["failed_samples"] = data["index"][~ok].tolist()[:100]
+    return {"summary": summary, "t": t, "bands": bands}

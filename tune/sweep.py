@@ -1,0 +1,109 @@
+"""Gain sweeps: a grid over one or two gain entries, every (grid point, terrain) pair one
+rollout of a single vmapped batch.
+
+An axis is `NAME:COORD=LO:HI:N`: NAME one of M_des, K_d, K_p (COORD a task coordinate X,
+theta, z_ee or 0..2: the diagonal entry) or K_F (COORD front/rear/both or 0..1); N values
+spaced geometrically (the default) or linearly. Example: K_p:X=50:2000:6.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from rover_jax.cli import UsageError
+from rover_jax.controller import Gains
+
+from .batch import DTYPE, broadcast, cast, evaluate
+from .objective import ObjectiveConfig
+
+_COORDS = {"X": 0, "theta": 1, "z_ee": 2, "z": 2, "front": 0, "rear": 1, "both": -1}
+
+
+class Axis(NamedTuple):
+    name: str
+    coord: int  # -1: every entry (K_F both wheels)
+    values: np.ndarray
+
+    @property
+    def label(self) -> str:
+        return f"{self.name}[{'both' if self.coord < 0 else self.coord}]"
+
+
+def parse_axis(text: str, linear: bool = False) -> Axis:
+    try:
+        head, rng = text.split("=", 1)
+        name, _, coord = head.partition(":")
+        lo, hi, num = rng.split(":")
+        lo, hi, num = float(lo), float(hi), int(num)
+    except ValueError:
+        raise UsageError(f"sweep axis '{text}': expected NAME:COORD=LO:HI:N (e.g. K_p:X=50:2000:6)") from None
+    name = name.strip()
+    if name not in ("M_des", "K_d", "K_p", "K_F"):
+        raise UsageError(f"sweep axis '{text}': gain must be M_des, K_d, K_p or K_F")
+    coord = coord.strip() or ("both" if name == "K_F" else "X")
+    c = _COORDS.get(coord)
+    if c is None:
+        try:
+            c = int(coord)
+        except ValueError:
+            raise UsageError(f"sweep axis '{text}': unknown coordinate '{coord}'") from None
+    if c >= (2 if name == "K_F" else 3) or (c < 0 and name != "K_F"):
+        raise UsageError(f"sweep axis '{text}': coordinate {coord} out of range")
+    if num < 1 or lo <= 0 and not linear or hi < lo:
+        raise UsageError(f"sweep axis '{text}': need N >= 1 and 0 < LO <= HI (or --linear)")
+    values = np.linspace(lo, hi, num) if linear else np.geomspace(lo, hi, num)
+    return Axis(name, c, values)
+
+
+def _set(gains: Gains, axis: Axis, value) -> Gains:
+    a = getattr(gains, axis.name)
+    if axis.name == "K_F":
+        value = jnp.asarray(value, a.dtype)
+        a = jnp.full_like(a, value) if axis.coord < 0 else a.at[axis.coord].set(value)
+    else:
+        a = a.at[axis.coord, axis.coord].set(jnp.asarray(value, a.dtype))
+    return dataclasses.replace(gains, **{axis.name: a})
+
+
+def grid_gains(base: Gains, axes: list[Axis]) -> tuple[Gains, list[tuple]]:
+    """Batched gains over the grid (row-major, first axis slowest) and the grid points."""
+    points = list(itertools.product(*[a.values for a in axes]))
+    out = []
+    for p in points:
+        g = base
+        for axis, v in zip(axes, p):
+            g = _set(g, axis, v)
+        out.append(g)
+    stacked = Gains(*[jnp.stack([getattr(g, f) for g in out]) for f in ("M_des", "K_d", "K_p", "K_F")])
+    return stacked, points
+
+
+def run_sweep(scenario, base: Gains, params, terrain, axes: list[Axis],
+              cfg: ObjectiveConfig = ObjectiveConfig()) -> dict:
+    """Mean objective, failures and mean normalised errors per grid point, shaped like the
+    grid (len(axes[0].values), len(axes[1].values)) (or 1-D)."""
+    G, points = grid_gains(cast(base), axes)
+    n_g, n_t = len(points), int(terrain.heights.shape[0])
+    gains_b = Gains(*[jnp.repeat(getattr(G, f), n_t, axis=0) for f in ("M_des", "K_d", "K_p", "K_F")])
+    terr_b = type(terrain)(**{f: jnp.tile(getattr(terrain, f), (n_g,) + (1,) * (getattr(terrain, f).ndim - 1))
+                              for f in ("x0", "dx", "heights", "mu_scale")})
+    m = evaluate(scenario, gains_b, broadcast(cast(params), n_g * n_t), terr_b, cfg=cfg)
+    shape = tuple(len(a.values) for a in axes)
+    per = lambda v: np.asarray(v).reshape(n_g, n_t)
+    J = per(m["objective"])
+    failed = per(m["failed"])
+    out = {"axes": [{"gain": a.label, "values": a.values.tolist()} for a in axes],
+           "mean_objective": J.mean(axis=1).reshape(shape),
+           "failures": failed.sum(axis=1).reshape(shape), "terrains": n_t}
+    for k in ("e_X", "e_theta", "e_z", "effort"):
+        v = np.where(failed, np.nan, per(m[k]))
+        with np.errstate(all="ignore"):
+            out[k] = np.nanmean(v, axis=1).reshape(shape)
+    best = int(np.argmin(J.mean(axis=1)))
+    out["best"] = {a.label: float(v) for a, v in zip(axes, points[best])}
+    return out

@@ -1,0 +1,111 @@
+"""Gradient-based gain tuning over a training terrain batch (optax, adam in log space).
+
+Each step differentiates every training rollout separately (vmap of value_and_grad), drops
+the gradients of failed rollouts and of any that came out non-finite, and combines the rest
+with the weights of the training risk: "mean" (equal weights) or "cvar" (the worst
+(1 - level) fraction). Per-rollout gradients are what keeps one diverging terrain from
+turning the whole step into NaN: in a grad of the batch mean, its NaN would reach every
+other sample's contribution through the shared gains. The iterate with the lowest training
+risk (failure penalties included) is returned, so a step that makes rollouts fail is never
+the answer even though a failed rollout's penalty has no gradient to push back with.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from rover_jax.controller import Gains
+from rover_jax.params import Params
+
+from . import transforms
+from .batch import cast, evaluate, one_rollout
+from .objective import ObjectiveConfig, cvar
+from .scenarios import Scenario
+
+
+class TuneResult(NamedTuple):
+    gains: Gains  # the best iterate
+    history: dict  # per step: risk, mean objective, failures, gradient norm, wall time
+    best_step: int
+    before: dict  # per-rollout validation metrics with the initial gains
+    after: dict  # ... with the tuned gains
+
+
+@functools.lru_cache(maxsize=None)
+def _grad_fn(scenario: Scenario, cfg: ObjectiveConfig, mode: str):
+    def loss(theta, params, terrain):
+        m = one_rollout(scenario, cfg, transforms.to_gains(theta, mode), params, terrain)
+        return m["objective"], m["failed"]
+
+    return jax.jit(jax.vmap(jax.value_and_grad(loss, has_aux=True), in_axes=(None, None, 0)))
+
+
+def risk_weights(J, usable, risk: str = "mean", level: float = 0.9):
+    """Weights (n,) over the training rollouts for combining their gradients."""
+    J = np.asarray(J, np.float64)
+    n = J.size
+    if risk == "mean":
+        w = usable.astype(float)
+    elif risk == "cvar":
+        k = max(1, int(np.ceil((1.0 - level) * n)))
+        w = np.zeros(n)
+        w[np.argsort(J)[n - k:]] = 1.0
+        w *= usable
+    else:
+        raise ValueError(f"unknown risk '{risk}' (known: mean, cvar)")
+    return w / max(w.sum(), 1.0)
+
+
+def risk_value(J, risk: str = "mean", level: float = 0.9) -> float:
+    return float(np.mean(J)) if risk == "mean" else float(cvar(jnp.asarray(J), level))
+
+
+def tune_gains(scenario: Scenario, params: Params, gains0: Gains, train_terrain, val_terrain, *,
+               steps: int = 10, learning_rate: float = 0.1, mode: str = "diagonal",
+               risk: str = "mean", level: float = 0.9, cfg: ObjectiveConfig = ObjectiveConfig(),
+               progress: Callable[[str], None] | None = None) -> TuneResult:
+    """Tune from gains0 on the training batch for `steps` adam steps; score both gain sets
+    on the validation batch."""
+    params, gains0 = cast(params), cast(gains0)
+    theta = transforms.init(gains0, mode)
+    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(learning_rate))
+    opt_state = opt.init(theta)
+    grad_fn = _grad_fn(scenario, cfg, mode)
+    history = {k: [] for k in ("step", "risk", "mean", "failures", "dropped", "grad_norm", "wall_s")}
+    best = (np.inf, theta, 0)
+    t_start = time.perf_counter()
+    for step in range(steps + 1):  # the last pass only scores the final iterate
+        (J, failed), g = grad_fn(theta, params, train_terrain)
+        J, failed = np.asarray(J), np.asarray(failed)
+        finite = np.asarray(jnp.all(jnp.stack([jnp.all(jnp.isfinite(l.reshape(l.shape[0], -1)), axis=1)
+                                               for l in jax.tree_util.tree_leaves(g)]), axis=0))
+        usable = finite & ~failed
+        r = risk_value(J, risk, level)
+        if r < best[0]:
+            best = (r, theta, step)
+        w = jnp.asarray(risk_weights(J, usable, risk, level), jnp.float32)
+        g = jax.tree_util.tree_map(
+            lambda l: jnp.tensordot(w, jnp.where(usable.reshape((-1,) + (1,) * (l.ndim - 1)), l, 0.0), 1), g)
+        gnorm = float(optax.tree.norm(g))
+        for k, v in (("step", step), ("risk", r), ("mean", float(J.mean())),
+                     ("failures", int(failed.sum())), ("dropped", int((~usable).sum())),
+                     ("grad_norm", gnorm), ("wall_s", time.perf_counter() - t_start)):
+            history[k].append(v)
+        if progress:
+            progress(f"step {step:3d}/{steps}  train {risk} {r:.4g}  failures {int(failed.sum())}"
+                     f"  |grad| {gnorm:.3g}  {time.perf_counter() - t_start:.1f} s")
+        if step == steps:
+            break
+        updates, opt_state = opt.update(g, opt_state, theta)
+        theta = optax.apply_updates(theta, updates)
+    gains = transforms.to_gains(best[1], mode)
+    before = evaluate(scenario, gains0, params, val_terrain, cfg=cfg)
+    after = evaluate(scenario, gains, params, val_terrain, cfg=cfg)
+    return TuneResult(gains, history, best[2], before, after)
