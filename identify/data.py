@@ -23,6 +23,8 @@ STATE_COLUMNS = ("x", "z", "pitch", "arm", "vx", "vz", "pitch_rate", "arm_rate",
                  "omega_f", "omega_r")
 # Scale of a continuity mismatch between segments, per state [SI]: the size of a
 # discrepancy that counts as one standard deviation of the penalty.
+# Segment starts slower than this [m/s] are guessed at rest (see _guess_states).
+_REST_SPEED = 0.05
 CONTINUITY_SCALE = np.array([1e-3, 1e-4, 1e-4, 1e-4, 1e-3, 1e-3, 1e-3, 1e-3, 1e-2, 1e-2])
 
 
@@ -65,12 +67,24 @@ def _guess_states(log: Log, starts: np.ndarray, R: tuple[float, float], psi0: fl
             out[:, k] = deriv(base)[starts]
         elif name == "arm":
             out[:, k] = psi0
+    # Position: the terrain under the wheels depends on X to a fraction of a bump, while a
+    # position sensor is often far noisier than a speed sensor (with the simulator's
+    # relative noise, 0.1 m against 0.01 m/s on the example log). A segment started a bump
+    # away stalls in a wrong minimum, so X is guessed from the integrated speed, offset to
+    # match the measured positions in the least-squares sense.
+    if "x" in cols and "vx" in cols:
+        v = cols["vx"]
+        integral = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(t))])
+        out[:, 0] = (integral + np.mean(cols["x"] - integral))[starts]
     # Wheel spin: rolling without slip at the measured ground speed. A measured spin rate is
     # a worse first guess: at low speed its noise alone means large slip, where the tyre
     # force saturates and its gradient vanishes, and the fit can stall there; from zero slip
     # (the linear tyre range) it moves to the true slip, saturated or not.
+    # Below the slip regularisation speed even a small speed error is a large slip (at
+    # 1 cm/s, 20% with v_eps = 5 cm/s); a start that slow is taken as rolling from rest.
     if "vx" in cols or "x" in cols:
-        speed = out[:, 4]
+        speed = np.where(np.abs(out[:, 4]) < _REST_SPEED, 0.0, out[:, 4])
+        out[:, 4] = speed
         out[:, 8], out[:, 9] = speed / R[0], speed / R[1]
     else:
         for k, name in ((8, "omega_f"), (9, "omega_r")):

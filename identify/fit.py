@@ -111,7 +111,8 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] = DEFAULT_FIT, preset: str = 
              overrides: dict | None = None, init: dict | None = None, terrain: str = "flat",
              dt: float = 1e-3, segment_seconds: float = 0.5, method: str = "lm",
              max_iter: int = 40, holdout: float = 0.0, noise: dict | None = None,
-             scheme: str = "imex", progress: Callable | None = None) -> FitResult:
+             scheme: str = "imex", progress: Callable | None = None,
+             chain_seconds: float = 4.0) -> FitResult:
     """Fit `fit` parameters to `logs`; every other parameter stays at preset + overrides."""
     t_start = time.perf_counter()
     fit = tuple(fit)
@@ -138,6 +139,16 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] = DEFAULT_FIT, preset: str = 
             n_val = int(round(holdout * len(idx)))
             if 0 < n_val < len(idx):
                 validation[idx[-n_val:]] = True
+    # Continuity links are cut every `chain_seconds`: each chain is its own multiple-shooting
+    # problem (the parameters are shared). Long chains of stiff continuity penalties make
+    # the normal equations badly conditioned and Levenberg-Marquardt crawl; a cut costs
+    # only the information of one link.
+    per_chain = max(1, int(round(chain_seconds / segment_seconds)))
+    for li in range(len(logs)):
+        idx = np.nonzero(seg.log_index == li)[0]
+        for k, j in enumerate(idx):
+            if (k + 1) % per_chain == 0:
+                seg.next_segment[j] = -1
     # A continuity link counts only within the training or within the validation part.
     seg.next_segment = np.where(
         (seg.next_segment >= 0) & (validation == validation[np.maximum(seg.next_segment, 0)]),

@@ -30,8 +30,8 @@ DTYPE = jnp.float32
 
 def enable_compilation_cache(path: str | None = None) -> str:
     """Persistent XLA cache (a closed-loop gradient compiles in about a minute on 2 cores);
-    ROVER_JAX_CACHE or ~/.cache/rover_jax/xla by default."""
-    path = path or os.environ.get("ROVER_JAX_CACHE") or os.path.expanduser("~/.cache/rover_jax/xla")
+    ROVER_JAX_CACHE or ~/.cache/rover-jax/xla by default (as the CLI)."""
+    path = path or os.environ.get("ROVER_JAX_CACHE") or os.path.expanduser("~/.cache/rover-jax/xla")
     os.makedirs(path, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
