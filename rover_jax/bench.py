@@ -234,8 +234,14 @@ def measure_closed_loop(dtype_name: str, batches, steps: int):
         return None
     rates = {}
     for B in batches:
-        run = bench_fn(batch=B, steps=steps, dtype=dtype_name)
+        made = bench_fn(batch=B, steps=steps, dtype=dtype_name)
+        # The controller hands back (jitted function, its arguments).
+        fn, fn_args = made if isinstance(made, tuple) else (made, ())
+        run = lambda: jax.block_until_ready(fn(*fn_args))
+        t0 = time.perf_counter()
         run()
+        _log(f"{dtype_name} closed loop batch {B:5d}: compile+first run "
+             f"{time.perf_counter() - t0:.1f} s")
         t0 = time.perf_counter()
         run()
         rates[str(B)] = B * steps / (time.perf_counter() - t0)

@@ -32,9 +32,9 @@ from .model import State
 
 _GAMMA = 1.0 - 2.0**-0.5
 _DELTA = 1.0 - 1.0 / (2.0 * _GAMMA)
-NEWTON_ITERATIONS = 8
+NEWTON_ITERATIONS = 12
 _COUPLING_SWEEPS = 3
-_SWEEP_ITERATIONS = 3
+_SWEEP_ITERATIONS = 4
 
 
 def _spin_rate_fn(params, kin, law, command, classic):

@@ -83,7 +83,9 @@ def test_convergence_order_holds_on_sampled_sine_terrain(convergence):
     """Orders hold on a sampled terrain. This caught a C^1 interpolant (Catmull-Rom): h'' and
     with it the wheels' accelerations jumped at every grid node and both schemes fell to order
     ~1 (1.1 and 1.3 measured); the quintic Hermite interpolant is C^2."""
-    slope_rk4, _ = convergence("rk4", "sine", RK4_SUBS)
+    # dt from 4e-4 (tyre rate x dt = 1.2, inside RK4's region): at 2.5e-5 RK4 on the sine
+    # reaches the float64 rounding floor of this 0.5 s run (2.5e-13), which flattens a fit.
+    slope_rk4, _ = convergence("rk4", "sine", (125, 250, 500, 1000))
     slope_imex, _ = convergence("imex", "sine", IMEX_SUBS)
     assert slope_rk4 >= 3.5 and 1.7 <= slope_imex <= 2.5
 
