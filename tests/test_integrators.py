@@ -76,7 +76,7 @@ def test_imex_is_second_order(convergence):
     solved rates (model.with_rates does), else the stage value is O(h) off and the scheme
     first order (slope 1.06 measured before the fix)."""
     slope, errs = convergence("imex", "parabola", IMEX_SUBS)
-    assert 1.7 <= slope <= 2.5
+    assert slope >= 1.7 and slope <= 2.5
 
 
 def test_convergence_order_holds_on_sampled_sine_terrain(convergence):
