@@ -58,8 +58,9 @@ wheel torque = drive + chirp + steps, on each wheel:
   bursts: every 4 s from t = 2.5 s, a 0.3 s burst (raised-cosine edges) of 130 front and
          360 rear, alternately driving (x 1) and braking (x -0.55): driving at about 1.2
          times the friction limit mu F_z R of the preset, so the wheels spin up and the tyres
-         saturate briefly (what makes mu identifiable); braking stays inside the limit, so
-         no wheel locks or spins backwards. Between bursts peak |torque| is <= 29 front and
+         saturate briefly (what makes mu identifiable); braking near the limit can still
+         lock a wheel and spin it backwards for a moment (the rear wheel reaches -50 rad/s
+         at t = 14.7 s in the example log). Between bursts peak |torque| is <= 29 front and
          <= 87 rear, tractions well inside the Dugoff linear range.
 arm: the servo tracks psi0 + 0.25 sin(2 pi 0.3 t) + 0.12 sin(2 pi 1.1 t) rad, faded in over
   the first 0.5 s."""
