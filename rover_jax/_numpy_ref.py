@@ -22,10 +22,11 @@ import numpy as np
 
 _GAMMA = 1.0 - 2.0**-0.5
 _DELTA = 1.0 - 1.0 / (2.0 * _GAMMA)
-NEWTON_ITERATIONS = 8
+NEWTON_ITERATIONS = 12
 _COUPLING_SWEEPS = 3
-_SWEEP_ITERATIONS = 3
-_STRUT_ITERATIONS = 3
+_SWEEP_ITERATIONS = 4
+_STRUT_ITERATIONS = 6
+_CONTACT_ITERATIONS = 4
 _LIFTOFF_EPS = 1.0
 _FORCE_FLOOR = 1e-6
 _STATIC_ITERATIONS = 12
@@ -104,7 +105,7 @@ def params_dict(params) -> dict[str, float]:
 
 
 class NpTerrain:
-    """The grid of a rover_jax Terrain as NumPy float64 (cubic Hermite as terrain.py)."""
+    """The grid of a rover_jax Terrain as NumPy float64 (quintic Hermite as terrain.py)."""
 
     def __init__(self, terrain):
         self.x0 = float(np.asarray(terrain.x0))
@@ -122,25 +123,34 @@ class NpTerrain:
     def _coeffs(self, x):
         i, t = self._cell(x)
         h, n = self.h, self.n
-        h0, h1 = h[i], h[i + 1]
-        m0 = 0.5 * (h1 - h[max(i - 1, 0)]) if i > 0 else 0.0
-        m1 = 0.5 * (h[min(i + 2, n - 1)] - h0) if i + 1 < n - 1 else 0.0
-        return t, h0, h1, m0, m1
+        hm, h0, h1, hp = h[max(i - 1, 0)], h[i], h[i + 1], h[min(i + 2, n - 1)]
+        left, right = i > 0, i + 1 < n - 1
+        m0 = 0.5 * (h1 - hm) if left else 0.0
+        c0 = (h1 - 2.0 * h0 + hm) if left else 0.0
+        m1 = 0.5 * (hp - h0) if right else 0.0
+        c1 = (hp - 2.0 * h1 + h0) if right else 0.0
+        return t, h0, m0, c0, h1, m1, c1
+
+    @staticmethod
+    def _quintic(t, h0, m0, c0, h1, m1, c1):
+        t2, t3, t4, t5 = t * t, t**3, t**4, t**5
+        value = ((1 - 10 * t3 + 15 * t4 - 6 * t5) * h0 + (t - 6 * t3 + 8 * t4 - 3 * t5) * m0
+                 + (0.5 * t2 - 1.5 * t3 + 1.5 * t4 - 0.5 * t5) * c0
+                 + (10 * t3 - 15 * t4 + 6 * t5) * h1 + (-4 * t3 + 7 * t4 - 3 * t5) * m1
+                 + (0.5 * t3 - t4 + 0.5 * t5) * c1)
+        d1 = ((-30 * t2 + 60 * t3 - 30 * t4) * h0 + (1 - 18 * t2 + 32 * t3 - 15 * t4) * m0
+              + (t - 4.5 * t2 + 6 * t3 - 2.5 * t4) * c0 + (30 * t2 - 60 * t3 + 30 * t4) * h1
+              + (-12 * t2 + 28 * t3 - 15 * t4) * m1 + (1.5 * t2 - 4 * t3 + 2.5 * t4) * c1)
+        d2 = ((-60 * t + 180 * t2 - 120 * t3) * h0 + (-36 * t + 96 * t2 - 60 * t3) * m0
+              + (1 - 9 * t + 18 * t2 - 10 * t3) * c0 + (60 * t - 180 * t2 + 120 * t3) * h1
+              + (-24 * t + 84 * t2 - 60 * t3) * m1 + (3 * t - 12 * t2 + 10 * t3) * c1)
+        return value, d1, d2
 
     def height(self, x):
-        t, h0, h1, m0, m1 = self._coeffs(x)
-        t2, t3 = t * t, t * t * t
-        return (2 * t3 - 3 * t2 + 1) * h0 + (t3 - 2 * t2 + t) * m0 + (-2 * t3 + 3 * t2) * h1 \
-            + (t3 - t2) * m1
+        return self._quintic(*self._coeffs(x))[0]
 
     def taylor(self, x):
-        t, h0, h1, m0, m1 = self._coeffs(x)
-        t2, t3 = t * t, t * t * t
-        value = ((2 * t3 - 3 * t2 + 1) * h0 + (t3 - 2 * t2 + t) * m0 + (-2 * t3 + 3 * t2) * h1
-                 + (t3 - t2) * m1)
-        d1 = (6 * t2 - 6 * t) * h0 + (3 * t2 - 4 * t + 1) * m0 + (-6 * t2 + 6 * t) * h1 \
-            + (3 * t2 - 2 * t) * m1
-        d2 = (12 * t - 6) * h0 + (6 * t - 4) * m0 + (-12 * t + 6) * h1 + (6 * t - 2) * m1
+        value, d1, d2 = self._quintic(*self._coeffs(x))
         inside = self.x0 <= x <= self.x_end
         return value, (d1 / self.dx if inside else 0.0), (d2 / self.dx**2 if inside else 0.0)
 
@@ -179,7 +189,7 @@ _DIRS = 5  # four unit directions for the Jacobian, then q_b'
 
 class Kin:
     __slots__ = ("pos", "vel", "jac", "kappa", "strut_force", "compression", "normal_load",
-                 "tread_speed", "mu")
+                 "tread_speed", "mu", "local", "qb")
 
 
 def _points(p, ref, local, qb: list[_T]):
@@ -218,22 +228,29 @@ def _local_terrain(p, ref, terrain: NpTerrain, qb):
     for s, R in ((1.0, p["R_F"]), (-1.0, p["R_R"])):
         A_x = qb[0] + s * half * math.cos(a)
         A_z = z_c + s * half * math.sin(a)
-        l0 = (A_z - R - terrain.height(A_x)) / math.cos(a)
-        x_c = A_x + l0 * math.sin(a)
+        l = (A_z - R - terrain.height(A_x)) / math.cos(a)
+        for _ in range(_CONTACT_ITERATIONS):
+            l = (A_z - R - terrain.height(A_x + l * math.sin(a))) / math.cos(a)
+        x_c = A_x + l * math.sin(a)
         h, h1, h2 = terrain.taylor(x_c)
         xs.append(x_c), hs.append(h), h1s.append(h1), h2s.append(h2)
     return xs, hs, h1s, h2s
 
 
-def kinematics(p, ref, terrain: NpTerrain, q, qd) -> Kin:
-    qb, qbd = q[:4], qd[:4]
-    local = _local_terrain(p, ref, terrain, qb)
+def _jets(p, ref, local, qb, qbd):
     seeds = np.zeros((4, _DIRS))
     seeds[:, :4] = np.eye(4)
     seeds[:, 4] = qbd
     args = [_T(float(qb[j]), seeds[j], np.zeros(_DIRS)) for j in range(4)]
-    pts = _points(p, ref, local, args)
+    return _points(p, ref, local, args)
+
+
+def kinematics(p, ref, terrain: NpTerrain, q, qd) -> Kin:
+    qb, qbd = q[:4], qd[:4]
+    local = _local_terrain(p, ref, terrain, qb)
+    pts = _jets(p, ref, local, qb, qbd)
     kin = Kin()
+    kin.local, kin.qb = local, np.array(qb[:4], dtype=float)
     kin.pos = np.array([float(v.c0) for v in pts])
     kin.jac = np.array([np.broadcast_to(v.c1, (_DIRS,))[:4] for v in pts])
     kin.kappa = np.array([2.0 * np.broadcast_to(v.c2, (_DIRS,))[4] for v in pts])
@@ -243,8 +260,11 @@ def kinematics(p, ref, terrain: NpTerrain, q, qd) -> Kin:
 
 
 def with_rates(p, ref, kin: Kin, q, qbd) -> Kin:
+    """Rate-dependent parts at the same configuration, velocity-product terms included."""
     new = Kin()
-    new.pos, new.jac, new.kappa, new.mu = kin.pos, kin.jac, kin.kappa, kin.mu
+    new.pos, new.jac, new.mu, new.local, new.qb = kin.pos, kin.jac, kin.mu, kin.local, kin.qb
+    pts = _jets(p, ref, kin.local, kin.qb, qbd)
+    new.kappa = np.array([2.0 * np.broadcast_to(v.c2, (_DIRS,))[4] for v in pts])
     new.vel = kin.jac @ qbd
     l, ld = kin.pos[8:10], new.vel[8:10]
     K = np.array([p["K_F"], p["K_R"]])
