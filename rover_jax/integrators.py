@@ -29,6 +29,7 @@ import jax.numpy as jnp
 
 from . import model
 from .model import State
+from .tyre import longitudinal_force
 
 _GAMMA = 1.0 - 2.0**-0.5
 _DELTA = 1.0 - 1.0 / (2.0 * _GAMMA)
@@ -45,7 +46,6 @@ def _spin_rate_fn(params, kin, law, command, classic):
 
     def g(omega, a):
         V, F_z, mu, R, J_w, C_x, v_eps, law_, cmd = a
-        from .tyre import longitudinal_force
         F = longitudinal_force(V, R * omega, F_z, mu, C_x, v_eps, classic)
         return (law_.wheel_torques(cmd, F) - R * F) / J_w
 

@@ -65,13 +65,14 @@ def measurements(params: Params, ref: StaticRef, terrain: Terrain, law, command,
     kin = model.kinematics(params, ref, terrain, state.q, state.qd)
     F = model.tyre_traction(params, kin, state.qd[4:], classic)
     q, qd = state.q, state.qd
+    torques = law.wheel_torques(command, F)
     return {
         "x": q[0], "z": q[1], "pitch": q[2], "arm": q[3],
         "vx": qd[0], "vz": qd[1], "pitch_rate": qd[2], "arm_rate": qd[3],
         "omega_f": qd[4], "omega_r": qd[5],
         "susp_f": kin.compression[0], "susp_r": kin.compression[1],
         "fx_f": F[0], "fx_r": F[1], "fz_f": kin.normal_load[0], "fz_r": kin.normal_load[1],
-        "torque_f": law.wheel_torques(command, F)[0], "torque_r": law.wheel_torques(command, F)[1],
+        "torque_f": torques[0], "torque_r": torques[1],
         "torque_arm": law.arm_torque(command),
     }
 
