@@ -11,6 +11,11 @@ every `record_every`-th interval.
 
 Reverse mode re-computes each interval from its starting state (`jax.checkpoint`), so the
 memory of a gradient is one state per interval rather than every stage of every step.
+
+The same rollout serves every rover: a `Rover` names the step of each scheme, the reference
+its steps need (the planar static equilibrium), its measured channels, its initial state and
+its default actuator law. `PLANAR` is the default; `rover_jax.four_wheel.FOUR_WHEEL` is the
+general-motion rover.
 """
 
 from __future__ import annotations
@@ -24,10 +29,31 @@ import jax.numpy as jnp
 from . import model
 from .actuators import OpenLoop
 from .integrators import SCHEMES
+from .logs import PLANAR_INPUTS, PLANAR_OUTPUTS
 from .model import State, StaticRef
 from .params import Params
 from .statics import static_equilibrium
 from .terrain import Terrain
+
+
+@dataclasses.dataclass(frozen=True)
+class Rover:
+    """What `rollout` needs to know about a rover model (static, hashable).
+
+    step(scheme) -> step(params, ref, terrain, law, command, state, dt, classic) -> state;
+    reference(params) -> ref (a pytree computed once per rollout); measurements(params, ref,
+    terrain, law, command, state, classic=False) -> dict of log channels; initial_state(params,
+    v0=0.0, dtype=None) -> state; default_law() -> the law used when none is given;
+    inputs / outputs: the log's input and measured column names."""
+
+    name: str
+    step: Callable
+    reference: Callable
+    measurements: Callable
+    initial_state: Callable
+    default_law: Callable
+    inputs: tuple = ()
+    outputs: tuple = ()
 
 
 @jax.tree_util.register_dataclass
@@ -81,16 +107,21 @@ def rollout(params: Params, terrain: Terrain, state0: State, inputs: Inputs, *,
             law=None, policy: Callable | None = None, policy_state=None, substeps: int = 1,
             scheme: str = "imex", record: Callable | None = measurements,
             record_every: int = 1, checkpoint: bool = True, classic: bool = False,
-            ref: StaticRef | None = None):
+            ref: StaticRef | None = None, rover: Rover | None = None):
     """Integrate K control intervals. Returns (final_state, final_policy_state, records).
+
+    rover: the model (`PLANAR` by default); the default `record` is its measurements.
 
     policy(params, ref, terrain, state, t, u, policy_state) -> (command, policy_state) is
     called once per interval; without one the command is the interval's input row u[k].
     records is a pytree with leading axis K // record_every (None if record is None).
     """
-    law = OpenLoop() if law is None else law
-    step = SCHEMES[scheme]
-    ref = static_equilibrium(params) if ref is None else ref
+    rover = PLANAR if rover is None else rover
+    law = rover.default_law() if law is None else law
+    step = rover.step(scheme)
+    ref = rover.reference(params) if ref is None else ref
+    if record is measurements:
+        record = rover.measurements
     K = inputs.t.shape[0]
     if K % record_every:
         raise ValueError(f"number of intervals {K} is not a multiple of record_every={record_every}")
@@ -124,3 +155,8 @@ def rollout(params: Params, terrain: Terrain, state0: State, inputs: Inputs, *,
     xs = jax.tree_util.tree_map(lambda a: a.reshape((K // record_every, record_every) + a.shape[1:]), xs)
     (state, pstate), records = jax.lax.scan(group, (state0, policy_state), xs)
     return state, pstate, records
+
+
+PLANAR = Rover(name="planar", step=SCHEMES.__getitem__, reference=static_equilibrium,
+               measurements=measurements, initial_state=initial_state, default_law=OpenLoop,
+               inputs=PLANAR_INPUTS, outputs=PLANAR_OUTPUTS)

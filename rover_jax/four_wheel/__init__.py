@@ -1,0 +1,34 @@
+"""The general-motion rover (MODEL.md section 9, paper section 5): four driven and steered
+wheels, body in the horizontal plane.
+
+API (wheel order fl, fr, rl, rr everywhere):
+- params: `FourWheelParams` (pytree of scalar leaves m, I_z, L_F, L_B, W_L, W_R, h_cg, R_F,
+  R_R, J_wF, J_wR, mu, C_x, C_y, g, v_eps, tau_lt), `preset(name, overrides)`,
+  `paper_four_wheel_params(**overrides)`, `PARAM_NAMES`, `parse_assignments` (--set).
+- state: `FourWheelState(q (7,) = (X, Y, yaw, phi_fl, phi_fr, phi_rl, phi_rr),
+  qd (7,) = their rates (X', Y' world frame, yaw', spin rates w_i), acc (2,) lagged
+  body-frame acceleration for load transfer, zero without it)`; `initial_state(params, v0)`.
+- command (8,) = (4 wheel channels, delta (4,) steering [rad]), through a law:
+  `OpenLoop4` (channels are torques [N m]) or `ForceLoop4(K_F)` (channels are desired
+  longitudinal tyre forces [N]). A law has wheel_torques(command, F_x) and steering(command).
+- reference: `FourWheelRef(normal_load (4,))` = `reference(params)` (static load split).
+- step: `imex_step(params, ref, terrain, law, command, state, dt, classic=False,
+  load_transfer=False)`, `rk4_step` (same signature), `SCHEMES`.
+- rollout: `rover_jax.rollout(params, terrain, state0, inputs, rover=FOUR_WHEEL, ...)`
+  (or `four_wheel_rover(load_transfer=True)`); records default to `measurements`, the
+  log channels x, y, yaw, vx, vy, yaw_rate, omega_*, fx_*, fy_*, fz_*, torque_*, steer_*.
+- physics: `model.evaluate` (tyre forces, torques, accelerations), `model.rates`,
+  `model.kinetic_energy`, `model.power_terms`, `model.wheel_velocities`.
+"""
+
+from .actuators import ForceLoop4 as ForceLoop4, OpenLoop4 as OpenLoop4
+from .integrators import SCHEMES as SCHEMES, imex_step as imex_step, rk4_step as rk4_step
+from .model import (WHEELS as WHEELS, FourWheelRef as FourWheelRef,
+                    FourWheelState as FourWheelState, kinetic_energy as kinetic_energy,
+                    reference as reference)
+from .params import (PARAM_NAMES as PARAM_NAMES, FourWheelParams as FourWheelParams,
+                     paper_four_wheel_params as paper_four_wheel_params,
+                     parse_assignments as parse_assignments, preset as preset)
+from .rover import (FOUR_WHEEL as FOUR_WHEEL, INPUTS as INPUTS, OUTPUTS as OUTPUTS,
+                    four_wheel_rover as four_wheel_rover, initial_state as initial_state,
+                    measurements as measurements)
