@@ -25,8 +25,7 @@ _DELTA = 1.0 - 1.0 / (2.0 * _GAMMA)
 NEWTON_ITERATIONS = 12
 _COUPLING_SWEEPS = 3
 _SWEEP_ITERATIONS = 4
-_STRUT_ITERATIONS = 6
-_CONTACT_ITERATIONS = 4
+_CONTACT_READS = 3
 _LIFTOFF_EPS = 1.0
 _FORCE_FLOOR = 1e-6
 _STATIC_ITERATIONS = 12
@@ -89,6 +88,18 @@ def _sin(x: _T) -> _T:
 def _cos(x: _T) -> _T:
     s, c = math.sin(x.c0), math.cos(x.c0)
     return _T(c, -s * x.c1, -s * x.c2 - 0.5 * c * x.c1 * x.c1)
+
+
+def _sqrt(x):
+    if not isinstance(x, _T):
+        return math.sqrt(x)
+    s = math.sqrt(x.c0)
+    d1 = x.c1 / (2.0 * s)
+    return _T(s, d1, (x.c2 - d1 * d1) / (2.0 * s))
+
+
+def _value(x) -> float:
+    return float(x.c0) if isinstance(x, _T) else float(x)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -207,16 +218,24 @@ def _points(p, ref, local, qb: list[_T]):
         A_x = X + (s * half) * ca
         A_z = z_c + (s * half) * sa
 
-        def h(x):
-            dx = x - x_c
-            return h0 + h1 * dx + (0.5 * h2) * dx * dx
-
-        l = (A_z - R - h(A_x)) / ca
-        for _ in range(_STRUT_ITERATIONS):
-            l = (A_z - R - h(A_x + l * sa)) / ca
+        l = _strut_length(A_x, A_z, ca, sa, R, (x_c, h0, h1, h2))
         out_w.append((A_x + l * sa, A_z - l * ca, l))
     return [X, z_c, X + half_arm * _cos(b), z_c + half_arm * _sin(b),
             out_w[0][0], out_w[0][1], out_w[1][0], out_w[1][1], out_w[0][2], out_w[1][2]]
+
+
+def _strut_length(A_x, A_z, ca, sa, R, local):
+    """model._strut_length: the strut length on a local quadratic terrain, in closed form."""
+    x_c, h0, h1, h2 = local
+    u = A_x - x_c
+    alpha = (0.5 * h2) * sa * sa
+    beta = ca + sa * (h1 + h2 * u)
+    gamma = h0 + h1 * u + (0.5 * h2) * u * u + R - A_z
+    disc = beta * beta - 4.0 * alpha * gamma
+    floor = 0.25 * beta * beta
+    if _value(disc) < _value(floor):
+        disc = floor
+    return -2.0 * gamma / (beta + _sqrt(disc))
 
 
 def _local_terrain(p, ref, terrain: NpTerrain, qb):
@@ -224,14 +243,14 @@ def _local_terrain(p, ref, terrain: NpTerrain, qb):
     a = theta0 + qb[2]
     z_c = z_s + qb[1]
     half = 0.5 * p["L0"]
+    ca, sa = math.cos(a), math.sin(a)
     xs, hs, h1s, h2s = [], [], [], []
     for s, R in ((1.0, p["R_F"]), (-1.0, p["R_R"])):
-        A_x = qb[0] + s * half * math.cos(a)
-        A_z = z_c + s * half * math.sin(a)
-        l = (A_z - R - terrain.height(A_x)) / math.cos(a)
-        for _ in range(_CONTACT_ITERATIONS):
-            l = (A_z - R - terrain.height(A_x + l * math.sin(a))) / math.cos(a)
-        x_c = A_x + l * math.sin(a)
+        A_x = qb[0] + s * half * ca
+        A_z = z_c + s * half * sa
+        x_c = A_x
+        for _ in range(_CONTACT_READS - 1):
+            x_c = A_x + _strut_length(A_x, A_z, ca, sa, R, (x_c,) + terrain.taylor(x_c)) * sa
         h, h1, h2 = terrain.taylor(x_c)
         xs.append(x_c), hs.append(h), h1s.append(h1), h2s.append(h2)
     return xs, hs, h1s, h2s

@@ -24,13 +24,10 @@ from .params import Params
 from .terrain import Terrain, friction_scale, height, height_taylor
 from .tyre import longitudinal_force
 
-# Fixed-point iterations for the strut length that keeps a wheel on the (locally quadratic)
-# terrain. The map's contraction factor is |h'(x) tan(a)|, about 1e-3 for realistic slopes
-# and pitch (0.03 on a steep sine at 0.1 rad pitch), so six iterations are exact to
-# rounding, and Jacobians from the implicit function theorem match the positions.
-_STRUT_ITERATIONS = 6
-# Grid reads that place the expansion point of the terrain at each contact (local_terrain).
-_CONTACT_ITERATIONS = 4
+# Terrain reads that place the expansion point of the terrain at each contact
+# (local_terrain): the first at the strut's attach point, each later one at the contact on
+# the previous read's local quadratic.
+_CONTACT_READS = 3
 # Scale [N] of the smooth max(., 0) on the normal load: gradients stay finite at lift-off and
 # the load is changed by at most eps^2/(4 F_z), 2e-4 N at 1 kN.
 _LIFTOFF_EPS = 1.0
@@ -70,23 +67,45 @@ def local_terrain(params: Params, ref: StaticRef, terrain: Terrain, qb):
     """Taylor coefficients (x_c, h, h', h'') of the terrain at each wheel's contact, (2,) each.
 
     The contact abscissa x_c is found on the primal values only (it is an expansion point,
-    not a model quantity), by the strut fixed-point iteration on the true terrain: each
-    iteration shrinks the gap to the contact by |h' tan a| (~0.03 at most), so after
-    _CONTACT_ITERATIONS the gap is below 1e-8 m. The kinematics then use the quadratic about
-    x_c, which has the terrain's value, slope and curvature at the contact to that
-    precision, so positions, Jacobians and velocity-product terms are exact, while every
-    derivative pass reuses the same few grid reads.
+    not a model quantity). Each read gives the terrain's quadratic about a point, and the
+    wheel's contact on that quadratic (`_strut_length`, exact) is the next point: the first
+    read is at the attach point, delta = l sin(a) (a few cm at most) from the contact, and
+    each read leaves an error of about h''' delta^3 / 6, so the third read is at the contact
+    to rounding. The kinematics then use the quadratic about x_c, which has the terrain's
+    value, slope and curvature at the contact to that precision, so positions, Jacobians and
+    velocity-product terms are exact, while every derivative pass reuses the same reads.
     """
     A_x, A_z, a = _attach_points(params, ref, jax.lax.stop_gradient(qb))
     A_x, A_z, a = jax.lax.stop_gradient((A_x, A_z, a))
     R = jax.lax.stop_gradient(radii(params))
-    h_at = jax.vmap(lambda x: height(terrain, x))
-    l = (A_z - R - h_at(A_x)) / jnp.cos(a)
-    for _ in range(_CONTACT_ITERATIONS):
-        l = (A_z - R - h_at(A_x + l * jnp.sin(a))) / jnp.cos(a)
-    x_c = jax.lax.stop_gradient(A_x + l * jnp.sin(a))
-    h, h1, h2 = jax.vmap(lambda x: height_taylor(terrain, x))(x_c)
-    return x_c, h, h1, h2
+    ca, sa = jnp.cos(a), jnp.sin(a)
+    taylor = jax.vmap(lambda x: height_taylor(terrain, x))
+    x_c = A_x
+    for _ in range(_CONTACT_READS - 1):
+        x_c = A_x + _strut_length(A_x, A_z, ca, sa, R, (x_c,) + taylor(x_c)) * sa
+    x_c = jax.lax.stop_gradient(x_c)
+    return (x_c,) + taylor(x_c)
+
+
+def _strut_length(A_x, A_z, ca, sa, R, local):
+    """Strut length l that puts the wheel centre W = A - l e2 at height R above the local
+    quadratic terrain h(x) = h0 + h1 (x - x_c) + h2 (x - x_c)^2 / 2, in closed form.
+
+    W_z - R = h(W_x) with W_x = A_x + l sin a, W_z = A_z - l cos a is the quadratic
+    alpha l^2 + beta l + gamma = 0 with alpha = h2 sin^2(a) / 2,
+    beta = cos a + sin a (h1 + h2 u), gamma = h(A_x) + R - A_z and u = A_x - x_c. Its root
+    near -gamma / beta is taken in the form that stays exact as alpha -> 0 (straight ground,
+    level chassis).
+    """
+    x_c, h0, h1, h2 = local
+    u = A_x - x_c
+    alpha = 0.5 * h2 * sa * sa
+    beta = ca + sa * (h1 + h2 * u)
+    gamma = h0 + h1 * u + 0.5 * h2 * u * u + R - A_z
+    # The discriminant is beta^2 (1 - O(h2 l sin^2 a)); the floor only keeps an impossible
+    # geometry (a ground curvature radius below the strut's sideways offset) finite.
+    disc = jnp.maximum(beta * beta - 4.0 * alpha * gamma, 0.25 * beta * beta)
+    return -2.0 * gamma / (beta + jnp.sqrt(disc))
 
 
 def strut_lengths_and_points(params: Params, ref: StaticRef, local, qb):
@@ -102,17 +121,9 @@ def strut_lengths_and_points(params: Params, ref: StaticRef, local, qb):
     b = a + psi
     ca, sa = jnp.cos(a), jnp.sin(a)
     half_arm = 0.5 * params.L
-    x_c, h0, h1, h2 = local
-
-    def h(x):
-        dx = x - x_c
-        return h0 + h1 * dx + 0.5 * h2 * dx * dx
-
     R = radii(params)
     # Wheel centre W = A - l e2, e2 = (-sin a, cos a); l keeps W_z = h(W_x) + R.
-    l = (A_z - R - h(A_x)) / ca
-    for _ in range(_STRUT_ITERATIONS):
-        l = (A_z - R - h(A_x + l * sa)) / ca
+    l = _strut_length(A_x, A_z, ca, sa, R, local)
     W_x = A_x + l * sa
     W_z = A_z - l * ca
     return jnp.stack([X, z_c, X + half_arm * jnp.cos(b), z_c + half_arm * jnp.sin(b),
@@ -209,11 +220,8 @@ def kinematics(params: Params, ref: StaticRef, terrain: Terrain, q, qd) -> Kinem
     R = radii(params)
     A_x = X + c * ca
     A_z = z_c + c * sa
-    # Strut length on the local quadratic terrain (same iteration as the reference).
-    hq = lambda x: h0 + h1c * (x - x_c) + 0.5 * h2 * (x - x_c) ** 2
-    l = (A_z - R - hq(A_x)) / ca
-    for _ in range(_STRUT_ITERATIONS):
-        l = (A_z - R - hq(A_x + l * sa)) / ca
+    # Strut length on the local quadratic terrain (closed form, as in the reference).
+    l = _strut_length(A_x, A_z, ca, sa, R, (x_c, h0, h1c, h2))
     W_x = A_x + l * sa
     W_z = A_z - l * ca
     h1 = h1c + h2 * (W_x - x_c)
