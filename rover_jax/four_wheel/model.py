@@ -118,7 +118,8 @@ def wheel_friction(p: FourWheelParams, terrain: Terrain, q):
     a, b = wheel_positions(p)
     c, s = jnp.cos(q[2]), jnp.sin(q[2])
     x = q[0] + a * c - b * s
-    return p.mu * jax.vmap(lambda xi: friction_scale(terrain, xi))(x)
+    # The terrain's dtype does not decide the model's (a float64 terrain with float32 params).
+    return p.mu * jax.vmap(lambda xi: friction_scale(terrain, xi))(x).astype(p.mu.dtype)
 
 
 def wheel_velocities(p: FourWheelParams, yaw, v, delta):

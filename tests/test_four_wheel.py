@@ -1,0 +1,268 @@
+"""The four-wheel (general motion) rover: physics invariants, closed-form cornering, gradients,
+batching and the integrator's order (MODEL.md section 9; issue 6)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rover_jax import ParameterError, parse_terrain_spec, rollout, uniform_inputs
+from rover_jax import four_wheel as fw
+from rover_jax.four_wheel import model
+
+FLAT = parse_terrain_spec("flat")
+P = fw.paper_four_wheel_params()
+
+
+def _command(torques, steer):
+    return jnp.concatenate([jnp.asarray(torques, float), jnp.asarray(steer, float)])
+
+
+# --------------------------------------------------------------------------------------------
+# Parameters
+
+
+def test_preset_validation_and_names():
+    assert float(P.m) == 640.0 and float(P.I_z) == pytest.approx(326.4)
+    assert float(jnp.sum(model.static_normal_loads(P))) == pytest.approx(640.0 * 3.71)
+    p = fw.preset("paper", fw.parse_assignments(["C_y=8000,mu=0.5"]))
+    assert float(p.C_y) == 8000.0 and float(p.mu) == 0.5
+    with pytest.raises(ParameterError, match="C_y = -1.0 must be positive"):
+        fw.preset("paper", {"C_y": -1.0})
+    with pytest.raises(ParameterError, match="unknown four-wheel parameter 'K_F'"):
+        fw.parse_assignments(["K_F=1"])
+    with pytest.raises(ParameterError, match="not a number"):
+        fw.parse_assignments(["C_y=abc"])
+
+
+def test_wheel_forces_enter_through_the_transpose_of_the_wheel_velocity_map():
+    """G^T: generalized_forces must be the adjoint of wheel_velocities for any state."""
+    rng = np.random.default_rng(0)
+    yaw, delta = 0.7, jnp.asarray(rng.normal(size=4) * 0.3)
+    v = jnp.asarray(rng.normal(size=3))
+    F_x, F_y = jnp.asarray(rng.normal(size=4)), jnp.asarray(rng.normal(size=4))
+    V, V_l = model.wheel_velocities(P, yaw, v, delta)
+    Q = model.generalized_forces(P, yaw, delta, F_x, F_y)
+    assert float(Q @ v) == pytest.approx(float(F_x @ V + F_y @ V_l), rel=1e-13)
+    # eq 38-b: the front-left wheel's body-frame velocity (u - W_L r, w + L_F r)
+    u, w, r = 1.3, -0.2, 0.4
+    V, V_l = model.wheel_velocities(P, 0.0, jnp.array([u, w, r]), jnp.zeros(4))
+    assert float(V[0]) == pytest.approx(u - 0.6 * r) and float(V_l[0]) == pytest.approx(w + r)
+    assert float(V[3]) == pytest.approx(u + 0.6 * r) and float(V_l[3]) == pytest.approx(w - r)
+
+
+# --------------------------------------------------------------------------------------------
+# Power balance
+
+
+def _power_balance(load_transfer: bool) -> float:
+    """1 s of driving, braking and steering, RK4 at dt = 1e-4 s with the motor and slip work
+    integrated by the same RK4 (augmented state). Returns |dT - W_motor - W_slip| / work."""
+    dt, n = 1e-4, 10_000
+    law = fw.OpenLoop4()
+    ref = fw.reference(P)
+
+    def command(t):
+        T = jnp.stack([20.0 * jnp.sin(3 * t), -15.0 + 0 * t, 60.0 * jnp.cos(2 * t), 40.0 + 0 * t])
+        steer = 0.2 * jnp.sin(2.5 * t)
+        return jnp.concatenate([T, jnp.stack([steer, steer, -0.3 * steer, -0.3 * steer])])
+
+    def f(y, t):
+        s, _ = y
+        cmd = command(t)
+        forces = model.evaluate(P, ref, FLAT, law, cmd, s, load_transfer)
+        motors, slip = model.power_terms(P, forces, s)
+        ds = model.rates(P, ref, FLAT, law, cmd, s, load_transfer)
+        return ds, jnp.stack([motors, slip])
+
+    def step(y, k):
+        t = k * dt
+        add = lambda y, d, c: jax.tree_util.tree_map(lambda a, b: a + c * b, y, d)
+        k1 = f(y, t)
+        k2 = f(add(y, k1, dt / 2), t + dt / 2)
+        k3 = f(add(y, k2, dt / 2), t + dt / 2)
+        k4 = f(add(y, k3, dt), t + dt)
+        return jax.tree_util.tree_map(lambda a, b, c, d, e: a + dt / 6 * (b + 2 * c + 2 * d + e),
+                                      y, k1, k2, k3, k4), None
+
+    s0 = fw.initial_state(P, 1.5)
+    (s1, work), _ = jax.jit(lambda y: jax.lax.scan(step, y, jnp.arange(n, dtype=float)))(
+        (s0, jnp.zeros(2)))
+    dT = float(model.kinetic_energy(P, s1) - model.kinetic_energy(P, s0))
+    W_motor, W_slip = (float(w) for w in work)
+    assert W_slip < -1.0 and abs(W_motor) > 10.0  # the run does dissipate and drive
+    assert abs(float(s1.qd[2])) > 0.05  # and turns
+    return abs(dT - W_motor - W_slip) / (abs(W_motor) + abs(W_slip))
+
+
+@pytest.mark.parametrize("load_transfer", [False, True])
+def test_power_balance_rk4(load_transfer):
+    assert _power_balance(load_transfer) < 1e-6
+
+
+# --------------------------------------------------------------------------------------------
+# Steady turn against the linear bicycle
+
+
+def _bicycle_steady_state(m, L_F, L_B, C_axle, u, delta):
+    """Closed-form steady cornering of a linear-tyre two-axle vehicle, front steer delta, rear
+    steer zero, axle cornering stiffness C_axle (two wheels of C_y each) front and rear.
+
+    Slip angles alpha_f = beta + L_F r / u - delta, alpha_r = beta - L_B r / u; lateral axle
+    forces -C alpha; balance F_f + F_r = m u r, L_F F_f = L_B F_r. Hence
+        r = u delta / (L + K u^2),  K = m (L_B C_r - L_F C_f) / (L C_f C_r)
+        beta = r (L_B / u - m u L_F / (L C_r)).
+    """
+    L = L_F + L_B
+    K = m * (L_B - L_F) / (L * C_axle)
+    r = u * delta / (L + K * u**2)
+    beta = r * (L_B / u - m * u * L_F / (L * C_axle))
+    return r, beta
+
+
+def test_steady_turn_matches_linear_bicycle():
+    """Constant front steer, speed held by a rear-wheel speed loop, linear tyres (mu so large
+    the Dugoff factor stays 1). The understeer term K u^2 changes the yaw rate by 7-20% and
+    the side slip by 24-67% at these speeds (3 and 5 m/s), so the check sees the dynamics, not only the
+    kinematics."""
+    p = fw.preset("paper", {"L_F": 0.8, "L_B": 1.2, "C_y": 4000.0, "mu": 100.0})
+    delta = 0.03
+    dt, T = 1e-3, 2.5
+    K = int(round(T / dt))
+
+    def speed_loop(params, ref, terrain, state, t, u_cmd, pstate):
+        yaw = state.q[2]
+        u = state.qd[0] * jnp.cos(yaw) + state.qd[1] * jnp.sin(yaw)
+        T_r = 150.0 * (u_cmd[0] - u)
+        zero = jnp.zeros_like(T_r)
+        return jnp.stack([zero, zero, T_r, T_r, u_cmd[1], u_cmd[1], zero, zero]), pstate
+
+    @jax.jit
+    def run(u_des):
+        u_in = jnp.tile(jnp.stack([u_des, jnp.asarray(delta)]), (K, 1))
+        _, _, rec = rollout(p, FLAT, fw.initial_state(p, u_des), uniform_inputs(u_in, dt),
+                            rover=fw.FOUR_WHEEL, policy=speed_loop, record_every=50)
+        return rec
+
+    for u_des in (3.0, 5.0):
+        rec = jax.device_get(run(jnp.asarray(u_des)))
+        yaw = rec["yaw"]
+        u = rec["vx"] * np.cos(yaw) + rec["vy"] * np.sin(yaw)
+        w = -rec["vx"] * np.sin(yaw) + rec["vy"] * np.cos(yaw)
+        r_sim, beta_sim, u_end = rec["yaw_rate"][-1], np.arctan2(w[-1], u[-1]), u[-1]
+        # steady: yaw rate settled to 1e-5 relative over the last 0.5 s
+        assert abs(rec["yaw_rate"][-10] - r_sim) < 1e-5 * abs(r_sim)
+        # linear range: every tyre far from saturation
+        F = np.hypot(np.stack([rec[f"fx_{k}"] for k in fw.WHEELS]),
+                     np.stack([rec[f"fy_{k}"] for k in fw.WHEELS]))
+        assert F.max() < 0.01 * 100.0 * np.stack([rec[f"fz_{k}"] for k in fw.WHEELS]).min()
+        r_ref, beta_ref = _bicycle_steady_state(640.0, 0.8, 1.2, 2 * 4000.0, u_end, delta)
+        assert r_sim == pytest.approx(r_ref, rel=1e-2), (u_des, r_sim, r_ref)
+        assert beta_sim == pytest.approx(beta_ref, rel=1e-2), (u_des, beta_sim, beta_ref)
+        # and the understeer term matters at this speed: kinematic yaw rate is >= 7% off
+        assert abs(u_end * delta / 2.0 - r_ref) > 0.07 * r_ref
+        print(f"u {u_end:.4f}: yaw rate {r_sim:.6g} vs {r_ref:.6g}, side slip {beta_sim:.6g} vs {beta_ref:.6g}")
+
+
+# --------------------------------------------------------------------------------------------
+# Gradients
+
+
+def _loss_setup():
+    K, substeps = 15, 10  # 0.15 s in 1 ms steps
+    t = np.arange(K) * 0.01
+    u = np.zeros((K, 8))
+    u[:, 0:2] = 15.0
+    u[:, 2:4] = 100.0 * (t >= 0.05)[:, None]  # rear tyres into the Dugoff saturation range
+    u[:, 4:6] = 0.15 * np.sin(20 * t)[:, None]
+    inputs = uniform_inputs(jnp.asarray(u), 0.01)
+
+    def loss(theta, v0_base):
+        p = P.replace(C_x=P.C_x * jnp.exp(theta[0]), C_y=P.C_y * jnp.exp(theta[1]),
+                      mu=P.mu * jnp.exp(theta[2]))
+        s0 = fw.initial_state(p, v0_base + theta[3])
+        _, _, rec = rollout(p, FLAT, s0, inputs, rover=fw.FOUR_WHEEL, substeps=substeps)
+        return (jnp.sum(rec["vx"] ** 2) + 10 * jnp.sum(rec["y"] ** 2) + 10 * jnp.sum(rec["yaw_rate"] ** 2)
+                + 1e-4 * jnp.sum(rec["fy_fl"] ** 2) + 1e-4 * jnp.sum(rec["fx_rr"] ** 2))
+
+    return loss
+
+
+_LOSS = jax.jit(_loss_setup())
+_GRAD = jax.jit(jax.grad(_loss_setup()))
+
+
+@pytest.mark.parametrize("v0", [1.0, 0.0])
+def test_rollout_gradient_matches_central_differences(v0):
+    """d loss / d (log C_x, log C_y, log mu, v0) by reverse mode through the IMEX rollout
+    (implicit solves differentiated by the implicit function theorem) against central
+    differences, rolling at 1 m/s and from rest (v0 = 0: the regularised slips)."""
+    theta, v0 = jnp.zeros(4), jnp.asarray(v0)
+    g = np.asarray(_GRAD(theta, v0))
+    eps = 1e-5
+    fd = np.array([(float(_LOSS(theta.at[i].set(eps), v0)) - float(_LOSS(theta.at[i].set(-eps), v0)))
+                   / (2 * eps) for i in range(4)])
+    assert np.all(np.abs(fd) > 1e-6 * abs(float(_LOSS(theta, v0))))  # every parameter matters
+    np.testing.assert_allclose(g, fd, rtol=1e-5)
+
+
+# --------------------------------------------------------------------------------------------
+# Batching, order, float32
+
+
+def _short_run(p, v0, dtype=jnp.float64):
+    K = 20
+    u = np.tile([10.0, 10.0, 40.0, 30.0, 0.1, 0.1, 0.0, 0.0], (K, 1))
+    inputs = uniform_inputs(jnp.asarray(u, dtype), 0.01)
+    state, _, rec = rollout(p, FLAT, fw.initial_state(p, v0, dtype), inputs,
+                            rover=fw.FOUR_WHEEL, substeps=10)
+    return state, rec
+
+
+def test_vmap_over_params_and_initial_speed_equals_loop():
+    C_y = jnp.array([6e3, 1e4, 1.4e4])
+    v0 = jnp.array([0.0, 0.7, 1.5])
+    batched = jax.jit(jax.vmap(lambda c, v: _short_run(P.replace(C_y=c), v)))(C_y, v0)
+    single = jax.jit(lambda c, v: _short_run(P.replace(C_y=c), v))
+    for i in range(3):
+        one = single(C_y[i], v0[i])
+        for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(batched)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b)[i], rtol=1e-10, atol=1e-12)
+
+
+def test_float32_runs_and_agrees_with_float64():
+    p32 = fw.paper_four_wheel_params(dtype=jnp.float32)
+    s32, rec32 = jax.jit(lambda p: _short_run(p, 1.0, jnp.float32))(p32)
+    s64, rec64 = jax.jit(lambda p: _short_run(p, 1.0))(P)
+    assert s32.qd.dtype == jnp.float32 and rec32["fy_fl"].dtype == jnp.float32
+    for c in ("x", "y", "yaw", "vx", "yaw_rate", "omega_rl"):
+        np.testing.assert_allclose(np.asarray(rec32[c]), np.asarray(rec64[c]), rtol=2e-4,
+                                   atol=2e-5 * float(np.abs(rec64[c]).max()))
+
+
+def test_imex_is_second_order():
+    """Error at t = 0.3 s against RK4 at 1e-5 s, from 1 m/s with torques and steering: the
+    fitted slope of log error against log dt is 2 (ARS(2,2,2))."""
+    ref, law = fw.reference(P), fw.OpenLoop4()
+    cmd = _command([10.0, -5.0, 60.0, 30.0], [0.12, 0.1, -0.02, -0.02])
+    s0 = fw.initial_state(P, 1.0)
+    T = 0.3
+
+    def integrate(step):
+        @jax.jit
+        def run(dt, n):
+            return jax.lax.fori_loop(0, n, lambda i, s: step(P, ref, FLAT, law, cmd, s, dt), s0)
+        return run
+
+    exact = integrate(fw.rk4_step)(1e-5, 30_000)
+    imex = integrate(fw.imex_step)
+    dts = np.array([4e-3, 2e-3, 1e-3, 5e-4])
+    err = []
+    for dt in dts:
+        s = imex(dt, int(round(T / dt)))
+        err.append(float(jnp.max(jnp.abs(s.qd - exact.qd) / jnp.array([1, 1, 1, 10, 10, 3, 3]))))
+    slope = np.polyfit(np.log(dts), np.log(err), 1)[0]
+    assert 1.8 < slope < 2.2, (slope, err)
+    assert err[2] < 1e-5  # and accurate at the 1 ms control period
