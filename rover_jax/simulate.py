@@ -26,11 +26,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .actuators import OpenLoop
 from .cli import UsageError
 from .logs import LOG_FORMATS, PLANAR_INPUTS, PLANAR_OUTPUTS, LogError, _si_unit, read_log, write_log
 from .params import PARAM_NAMES, PRESETS, parse_assignments, preset, to_dict
-from .rollout import Inputs, initial_state, measurements, rollout
+from .rollout import PLANAR, Inputs, initial_state, rollout
 from .statics import static_equilibrium
 from .terrain import TERRAIN_KINDS, parse_terrain_spec
 
@@ -67,15 +66,21 @@ arm: the servo tracks psi0 + 0.25 sin(2 pi 0.3 t) + 0.12 sin(2 pi 1.1 t) rad, fa
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
+    from .four_wheel.simulate import EXCITE_HELP as FOUR_WHEEL_EXCITE_HELP
+
     p = subparsers.add_parser(
         "simulate", help="run a scenario and write a log",
         description="Simulate the planar rover open-loop and write a log (CSV, Parquet or NPZ) "
                     "whose metadata carries the true parameters.",
-        epilog=EXCITE_HELP + "\n\nNoise: --noise LEVEL adds Gaussian noise to every measured "
+        epilog=EXCITE_HELP + "\n" + FOUR_WHEEL_EXCITE_HELP + "\nNoise: --noise LEVEL adds Gaussian noise to every measured "
                "output column with std = LEVEL times the std of that clean column over the run "
                "(LEVEL 0.01 = 1%); the per-column std is written to the metadata 'noise_std'. "
                "Inputs and t are never noisy.",
         formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--rover", choices=("planar", "four-wheel"), default="planar",
+                   help="rover model (default planar; four-wheel: the general-motion rover of "
+                        "MODEL.md 9, open-loop torques and steering, see rover_jax/four_wheel/"
+                        "simulate.py for its --excite program)")
     p.add_argument("--preset", default="paper", help=f"parameter preset ({', '.join(PRESETS)})")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override a parameter (repeatable or comma-separated); names: "
@@ -99,10 +104,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                           "open-loop, zero-order hold between its samples; without torque_arm "
                           "the arm servo holds psi0")
     src.add_argument("--torque", default=None, metavar="T_F,T_R",
-                     help="constant wheel torques [N m] (default 0,0); the arm servo holds psi0")
+                     help="constant wheel torques [N m] (default 0,0); the arm servo holds psi0 "
+                          "(four-wheel: T_FL,T_FR,T_RL,T_RR)")
     src.add_argument("--excite", action="store_true",
                      help="rich excitation for identification (chirps, steps, arm motion; "
                           "see below)")
+    p.add_argument("--steer", default=None, metavar="D_F,D_R",
+                   help="four-wheel only, with --torque: constant front and rear steering [rad]")
     p.add_argument("--noise", type=float, default=0.0, metavar="LEVEL",
                    help="relative sensor noise (see below; default 0)")
     p.add_argument("--seed", type=int, default=0, help="seed of the noise and the --excite steps")
@@ -130,17 +138,18 @@ def _record_raw(params, ref, terrain, law, command, state):
     return state, command
 
 
-@functools.partial(jax.jit, static_argnames=("substeps", "scheme", "servo"))
-def _chunk(params, ref, terrain, state, t, dt, u, *, substeps, scheme, servo):
+@functools.partial(jax.jit, static_argnames=("substeps", "scheme", "servo", "rover"))
+def _chunk(params, ref, terrain, state, t, dt, u, *, substeps, scheme, servo, rover=PLANAR):
     """Integrate len(t) log intervals from `state`. Returns (state at the end, the measured
     channels of each interval's start state under its command)."""
-    law = OpenLoop()
+    law = rover.default_law()
     final, _, (ends, commands) = rollout(
         params, terrain, state, Inputs(t=t, dt=dt, u=u), law=law,
         policy=_arm_servo if servo else None, substeps=substeps, scheme=scheme,
-        record=_record_raw, checkpoint=False, ref=ref)
+        record=_record_raw, checkpoint=False, ref=ref, rover=rover)
     starts = jax.tree_util.tree_map(lambda s, e: jnp.concatenate([s[None], e[:-1]]), state, ends)
-    rows = jax.vmap(lambda s, c: measurements(params, ref, terrain, law, c, s))(starts, commands)
+    rows = jax.vmap(lambda s, c: rover.measurements(params, ref, terrain, law, c, s))(starts,
+                                                                                     commands)
     return final, rows
 
 
@@ -148,9 +157,10 @@ _static_equilibrium = jax.jit(static_equilibrium)
 
 
 def run_intervals(params, terrain, state0, t, dt, u, *, substeps: int, scheme: str = "imex",
-                  servo: bool, chunk: int, progress=None) -> dict[str, np.ndarray]:
-    """Simulate len(t) log intervals (numpy arrays t, dt (K,), u (K, 3)) in chunks of `chunk`
-    intervals; returns the measured channels per interval start, (K,) numpy arrays each."""
+                  servo: bool, chunk: int, progress=None, rover=PLANAR) -> dict[str, np.ndarray]:
+    """Simulate len(t) log intervals (numpy arrays t, dt (K,), u (K, n_inputs)) in chunks of
+    `chunk` intervals; returns the measured channels per interval start, (K,) numpy arrays
+    each. rover: the model (rollout.Rover); the arm servo is planar only."""
     K = t.shape[0]
     n_chunks = -(-K // chunk)
     pad = n_chunks * chunk - K
@@ -158,14 +168,15 @@ def run_intervals(params, terrain, state0, t, dt, u, *, substeps: int, scheme: s
         t = np.concatenate([t, t[-1] + dt[-1] * np.arange(1, pad + 1)])
         dt = np.concatenate([dt, np.full(pad, dt[-1])])
         u = np.concatenate([u, np.repeat(u[-1:], pad, axis=0)])
-    ref = _static_equilibrium(params)
+    ref = _static_equilibrium(params) if rover is PLANAR else jax.jit(rover.reference)(params)
     state = state0
     pieces = []
     start = time.perf_counter()
     for c in range(n_chunks):
         sl = slice(c * chunk, (c + 1) * chunk)
         state, rows = _chunk(params, ref, terrain, state, jnp.asarray(t[sl]), jnp.asarray(dt[sl]),
-                             jnp.asarray(u[sl]), substeps=substeps, scheme=scheme, servo=servo)
+                             jnp.asarray(u[sl]), substeps=substeps, scheme=scheme, servo=servo,
+                             rover=rover)
         pieces.append(jax.device_get(rows))
         if progress is not None:
             done = min((c + 1) * chunk, K)
@@ -286,6 +297,12 @@ def run(args) -> int:
     if not (math.isfinite(args.noise) and args.noise >= 0):
         raise UsageError(f"--noise must be a non-negative number, got {args.noise}")
     _check_output_paths(args)
+    if getattr(args, "rover", "planar") == "four-wheel":
+        from .four_wheel.simulate import run_four_wheel
+
+        return run_four_wheel(args)
+    if getattr(args, "steer", None) is not None:
+        raise UsageError("--steer needs --rover four-wheel")
 
     overrides = parse_assignments(args.set)
     params = preset(args.preset, overrides, dtype=jnp.float64)
@@ -424,7 +441,16 @@ def _write_json(path: str, data: dict) -> None:
     os.replace(tmp, path)
 
 
-def _plot(path: str, columns: dict, title: str) -> None:
+_PLANAR_PANELS = (
+    (("x",), "x [m]"), (("vx",), "vx [m/s]"),
+    (("pitch", "arm"), "angle [rad]"), (("susp_f", "susp_r"), "compression [m]"),
+    (("torque_f", "torque_r", "torque_arm"), "torque [N m]"),
+    (("fx_f", "fx_r", "fz_f", "fz_r"), "tyre force [N]"),
+)
+
+
+def _plot(path: str, columns: dict, title: str, panels=_PLANAR_PANELS) -> None:
+    """Six panels (3 x 2) of (column names, axis label)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -432,12 +458,6 @@ def _plot(path: str, columns: dict, title: str) -> None:
 
     t = columns["t"]
     fig, axes = plt.subplots(3, 2, figsize=(11, 8), sharex=True)
-    panels = [
-        (("x",), "x [m]"), (("vx",), "vx [m/s]"),
-        (("pitch", "arm"), "angle [rad]"), (("susp_f", "susp_r"), "compression [m]"),
-        (("torque_f", "torque_r", "torque_arm"), "torque [N m]"),
-        (("fx_f", "fx_r", "fz_f", "fz_r"), "tyre force [N]"),
-    ]
     for ax, (names, label) in zip(axes.ravel(), panels):
         for c in names:
             ax.plot(t, columns[c], label=c, lw=1)

@@ -266,3 +266,45 @@ def test_imex_is_second_order():
     slope = np.polyfit(np.log(dts), np.log(err), 1)[0]
     assert 1.8 < slope < 2.2, (slope, err)
     assert err[2] < 1e-5  # and accurate at the 1 ms control period
+
+
+# --------------------------------------------------------------------------------------------
+# Command line and logs
+
+
+def test_simulate_four_wheel_writes_a_log_that_replays(tmp_path, capsys):
+    from rover_jax.cli import main
+    from rover_jax.logs import read_log
+
+    out = tmp_path / "fw.csv"
+    assert main(["simulate", "--rover", "four-wheel", "--excite", "--duration", "2",
+                 "--set", "C_y=9000", "--out", str(out), "--quiet"]) == 0
+    log = read_log(out, rover="four_wheel")
+    for c in fw.INPUTS + fw.OUTPUTS:
+        assert c in log.columns, c
+    assert log.meta["rover"] == "four_wheel" and log.meta["truth"]["C_y"] == 9000.0
+    assert np.ptp(log["steer_fl"]) > 0.1 and np.max(np.abs(log["yaw_rate"])) > 0.02
+    assert np.max(np.abs(log["fy_fl"])) > 20.0  # cornering: the side force is excited
+    again = tmp_path / "replay.csv"
+    assert main(["simulate", "--rover", "four-wheel", "--inputs", str(out), "--set", "C_y=9000",
+                 "--out", str(again), "--quiet"]) == 0
+    replay = read_log(again, rover="four_wheel")
+    for c in fw.OUTPUTS:
+        np.testing.assert_allclose(replay[c], log[c], rtol=1e-9, atol=1e-9, err_msg=c)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--terrain", "sine:0.02,1"], "horizontal plane"),
+    (["--torque", "1,2"], "T_FL,T_FR,T_RL,T_RR"),
+    (["--set", "K_F=1"], "unknown four-wheel parameter 'K_F'"),
+    (["--torque", "1,1,1,1", "--steer", "0.1"], "D_F,D_R"),
+])
+def test_simulate_four_wheel_bad_input_exits_2_with_one_line(tmp_path, capsys, argv, message):
+    from rover_jax.cli import main
+
+    out = tmp_path / "bad.csv"
+    assert main(["simulate", "--rover", "four-wheel", "--duration", "1", "--out", str(out)]
+                + argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and message in err, err
+    assert not out.exists()
