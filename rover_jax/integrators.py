@@ -56,6 +56,14 @@ def _spin_rate_fn(params, kin, law, command, classic):
     return g, g_of_force, args
 
 
+def _newton_tolerance(dtype):
+    """Relative step [1] below which the spin Newton loop stops: eps^(2/3) of the dtype
+    (4e-11 in float64, 2e-5 in float32). The differentiable Newton step that follows squares
+    the error once more, and a loop that stops early saves most of its budget: from the
+    previous stage's spin rate Newton typically needs two or three iterations."""
+    return float(jnp.finfo(dtype).eps) ** (2.0 / 3.0)
+
+
 def solve_spin(params, kin, law, command, base, h, guess, classic=False,
                iterations=NEWTON_ITERATIONS):
     """Solve omega = base + h * omega'(omega) per wheel (backward-Euler-like stage).
@@ -74,17 +82,25 @@ def solve_spin(params, kin, law, command, base, h, guess, classic=False,
     def residual(w, a, b, hh):
         return w - b - hh * g(w, a)
 
-    def body(_, carry):
-        w, lo, hi = carry
+    tol = _newton_tolerance(base_sg.dtype)
+
+    def body(carry):
+        k, w, lo, hi, _ = carry
         r, dr = jax.jvp(lambda x: residual(x, args_sg, base_sg, h_sg), (w,), (ones,))
         lo = jnp.where(r < 0, w, lo)
         hi = jnp.where(r > 0, w, hi)
         w_new = w - r / dr
         inside = (w_new >= lo) & (w_new <= hi)
-        return jnp.where(inside, w_new, 0.5 * (lo + hi)), lo, hi
+        w_new = jnp.where(inside, w_new, 0.5 * (lo + hi))
+        done = jnp.all(inside & (jnp.abs(w_new - w) <= tol * (1.0 + jnp.abs(w))))
+        return k + 1, w_new, lo, hi, done
+
+    def unfinished(carry):
+        k, _, _, _, done = carry
+        return (k < iterations) & ~done
 
     w0 = jnp.clip(jax.lax.stop_gradient(guess), lo, hi)
-    w, _, _ = jax.lax.fori_loop(0, iterations, body, (w0, lo, hi))
+    _, w, _, _, _ = jax.lax.while_loop(unfinished, body, (0, w0, lo, hi, False))
     w = jax.lax.stop_gradient(w)
     # One differentiable Newton step from the solution: exact first derivatives (implicit
     # function theorem), since the residual vanishes there.
