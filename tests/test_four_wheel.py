@@ -212,7 +212,8 @@ def test_rollout_gradient_matches_central_differences(v0):
 # Batching, order, float32
 
 
-def _short_run(p, v0, dtype=jnp.float64):
+def _short_run(p, v0):
+    dtype = p.m.dtype
     K = 20
     u = np.tile([10.0, 10.0, 40.0, 30.0, 0.1, 0.1, 0.0, 0.0], (K, 1))
     inputs = uniform_inputs(jnp.asarray(u, dtype), 0.01)
@@ -221,21 +222,23 @@ def _short_run(p, v0, dtype=jnp.float64):
     return state, rec
 
 
+_SHORT_RUN = jax.jit(_short_run)
+
+
 def test_vmap_over_params_and_initial_speed_equals_loop():
     C_y = jnp.array([6e3, 1e4, 1.4e4])
     v0 = jnp.array([0.0, 0.7, 1.5])
     batched = jax.jit(jax.vmap(lambda c, v: _short_run(P.replace(C_y=c), v)))(C_y, v0)
-    single = jax.jit(lambda c, v: _short_run(P.replace(C_y=c), v))
     for i in range(3):
-        one = single(C_y[i], v0[i])
+        one = _SHORT_RUN(P.replace(C_y=C_y[i]), v0[i])
         for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(batched)):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b)[i], rtol=1e-10, atol=1e-12)
 
 
 def test_float32_runs_and_agrees_with_float64():
     p32 = fw.paper_four_wheel_params(dtype=jnp.float32)
-    s32, rec32 = jax.jit(lambda p: _short_run(p, 1.0, jnp.float32))(p32)
-    s64, rec64 = jax.jit(lambda p: _short_run(p, 1.0))(P)
+    s32, rec32 = _SHORT_RUN(p32, jnp.float32(1.0))
+    s64, rec64 = _SHORT_RUN(P.replace(C_y=jnp.asarray(1e4)), jnp.asarray(1.0))
     assert s32.qd.dtype == jnp.float32 and rec32["fy_fl"].dtype == jnp.float32
     for c in ("x", "y", "yaw", "vx", "yaw_rate", "omega_rl"):
         np.testing.assert_allclose(np.asarray(rec32[c]), np.asarray(rec64[c]), rtol=2e-4,
@@ -308,3 +311,88 @@ def test_simulate_four_wheel_bad_input_exits_2_with_one_line(tmp_path, capsys, a
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and message in err, err
     assert not out.exists()
+
+
+def test_imex_stable_and_accurate_with_a_stiff_force_loop():
+    """Per-wheel force loop K_F = 200 (fast mode near (K_F + R) C_x R / (J_w V), 1e6-1e8 1/s):
+    IMEX at the 1 ms control period against IMEX at 1e-5 s, from rest and rolling; and the
+    loop settles at its equilibrium traction K_F F_des / (K_F + R) (J_w w' is small)."""
+    ref, law = fw.reference(P), fw.ForceLoop4(K_F=jnp.full(4, 200.0))
+    cmd = _command([100.0, 100.0, 300.0, 300.0], [0.1, 0.1, 0.0, 0.0])
+
+    @jax.jit
+    def run(v0, dt, n):
+        s0 = fw.initial_state(P, v0)
+        return jax.lax.fori_loop(0, n, lambda i, s: fw.imex_step(P, ref, FLAT, law, cmd, s, dt), s0)
+
+    for v0, tol in ((0.0, 1.5e-3), (1.0, 1e-5)):
+        coarse, fine = run(v0, 1e-3, 200), run(v0, 1e-5, 20_000)
+        rel = jnp.abs(coarse.qd - fine.qd) / (jnp.abs(fine.qd) + 1e-3)
+        assert float(jnp.max(rel)) < tol, (v0, rel)
+        F_x = model.evaluate(P, ref, FLAT, law, cmd, coarse).F_x
+        target = 200.0 * cmd[:4] / (200.0 + model.radii(P))
+        np.testing.assert_allclose(np.asarray(F_x), np.asarray(target), rtol=1e-4)
+
+
+# --------------------------------------------------------------------------------------------
+# Identifiability of C_y from cornering (what `identify --rover four-wheel` would fit)
+
+
+def test_cornering_log_identifies_C_y():
+    """A 4 s log of the --excite program (torque steps, a friction-limit burst, a steering
+    sweep); Gauss-Newton on (log C_x, log C_y, log mu) over seven 0.5 s segments, each started
+    from the log's measured state, comparing only the motion channels (vx, vy, yaw_rate,
+    omega_*; the tyre-force channels would make C_y trivial). From C_y 40% low, C_x 30% and
+    mu 20% high, C_y comes back within 5% (the planar rover has no lateral dynamics, so it
+    cannot). Noise-free: this checks identifiability and the Jacobian, not a noise model."""
+    from rover_jax.four_wheel.simulate import excitation
+
+    rate, dt, D, seg = 100.0, 2e-3, 4.0, 50
+    t = np.arange(int(D * rate)) / rate
+    inputs = uniform_inputs(jnp.asarray(excitation(t, D, seed=1)), 1 / rate)
+    substeps = int(round(1 / (rate * dt)))
+    channels = ("vx", "vy", "yaw_rate") + tuple(f"omega_{w}" for w in fw.WHEELS)
+
+    def record(params, ref, terrain, law, command, state):
+        return state, fw.measurements(params, ref, terrain, law, command, state)
+
+    _, _, (states, rec) = jax.jit(lambda p: rollout(
+        p, FLAT, fw.initial_state(p, 0.0), inputs, rover=fw.FOUR_WHEEL, substeps=substeps,
+        record=record))(P)
+    y = np.stack([np.asarray(rec[c]) for c in channels], -1)  # (K, C) at interval ends
+    scale = y.std(axis=0)
+    S = (len(t) - 1) // seg
+    starts = 1 + seg * np.arange(S)  # segments start at a logged state, interval `start`
+    s0 = jax.tree_util.tree_map(lambda a: a[starts - 1], states)
+    seg_in = jax.tree_util.tree_map(lambda a: jnp.stack([a[s:s + seg] for s in starts]), inputs)
+    y_seg = jnp.asarray(np.stack([y[s:s + seg] for s in starts]) / scale)
+
+    def residual(theta):
+        p = P.replace(C_x=P.C_x * jnp.exp(theta[0]), C_y=P.C_y * jnp.exp(theta[1]),
+                      mu=P.mu * jnp.exp(theta[2]))
+
+        def one(state, inp):
+            _, _, r = rollout(p, FLAT, state, inp, rover=fw.FOUR_WHEEL, substeps=substeps)
+            return jnp.stack([r[c] for c in channels], -1)
+
+        return (jax.vmap(one)(s0, seg_in) / jnp.asarray(scale) - y_seg).ravel()
+
+    res_jac = jax.jit(lambda th: (residual(th), jax.jacfwd(residual)(th)))
+    theta = jnp.log(jnp.array([1.3, 0.6, 1.2]))
+    lam = 1e-3
+    for _ in range(25):  # Levenberg-Marquardt, steps capped at 30% (log space)
+        r, J = (np.asarray(a) for a in res_jac(theta))
+        A, g = J.T @ J, J.T @ r
+        step = np.linalg.solve(A + lam * np.diag(np.diag(A)), g)
+        step *= min(1.0, 0.3 / np.max(np.abs(step)))
+        trial = theta - step
+        if np.sum(np.asarray(res_jac(trial)[0]) ** 2) < np.sum(r**2):
+            theta, lam = trial, lam / 10
+        else:
+            lam *= 10
+        if np.max(np.abs(step)) < 1e-8:
+            break
+    C_x, C_y, mu = np.exp(np.asarray(theta))  # estimates relative to the truth
+    print(f"estimates / truth: C_x {C_x:.6f}, C_y {C_y:.6f}, mu {mu:.6f}")
+    assert abs(C_y - 1.0) < 0.05, (C_x, C_y, mu)
+    assert abs(C_x - 1.0) < 0.05 and abs(mu - 1.0) < 0.05, (C_x, C_y, mu)
