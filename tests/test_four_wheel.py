@@ -235,6 +235,45 @@ def test_vmap_over_params_and_initial_speed_equals_loop():
             np.testing.assert_allclose(np.asarray(a), np.asarray(b)[i], rtol=1e-10, atol=1e-12)
 
 
+def test_jitted_rollout_does_not_retrace_for_new_values():
+    f64 = lambda x: jnp.asarray(x, jnp.float64)
+    _SHORT_RUN(P.replace(C_y=f64(9e3)), f64(0.3))
+    n = _SHORT_RUN._cache_size()
+    _SHORT_RUN(P.replace(C_y=f64(7e3), mu=f64(0.5)), f64(0.8))
+    assert _SHORT_RUN._cache_size() == n
+    assert fw.four_wheel_rover(True) is fw.four_wheel_rover(True)  # hashable, cached option
+
+
+def test_load_transfer_follows_the_body_acceleration():
+    """Driving and turning with load transfer on: after 12 lag times the lag state is the
+    first-order lag of the body-frame acceleration, acc = a - tau_lt a' (to 0.5%); the loads
+    still sum to m g, and their moments balance the inertial force at the CoM height:
+    sum F_z a_i = -m h a_x, sum F_z b_i = -m h a_y (the preset's static moments are zero)."""
+    ref, law = fw.reference(P), fw.OpenLoop4()
+    cmd = _command([20.0, 20.0, 60.0, 60.0], [0.1, 0.1, 0.0, 0.0])
+    step = lambda i, s: fw.imex_step(P, ref, FLAT, law, cmd, s, 1e-3, load_transfer=True)
+    run = jax.jit(lambda s0, n: jax.lax.fori_loop(0, n, step, s0))
+
+    def body_acc(s):
+        f = model.evaluate(P, ref, FLAT, law, cmd, s, load_transfer=True)
+        return np.asarray(model.body_frame_acceleration(s.q[2], f.vd)), f
+
+    s_a = run(fw.initial_state(P, 2.0), 595)
+    s_b = run(s_a, 5)
+    s_c = run(s_b, 5)
+    (a_a, _), (a_b, f), (a_c, _) = body_acc(s_a), body_acc(s_b), body_acc(s_c)
+    acc = np.asarray(s_b.acc)
+    assert a_b[0] > 0.5 and a_b[1] > 0.05  # accelerating and turning left
+    np.testing.assert_allclose(acc, a_b - float(P.tau_lt) * (a_c - a_a) / 0.01, rtol=5e-3)
+    a, b = (np.asarray(x) for x in model.wheel_positions(P))
+    F_z, mh = np.asarray(f.F_z), float(P.m * P.h_cg)
+    # The smooth lift-off floor adds eps^2 / (4 F_z) (5e-4 N) to each load.
+    assert F_z.sum() == pytest.approx(float(P.m * P.g), abs=4e-3)
+    assert F_z @ a == pytest.approx(-mh * acc[0], abs=4e-3)
+    assert F_z @ b == pytest.approx(-mh * acc[1], abs=4e-3)
+    assert F_z[0] < F_z[2] and F_z[0] < F_z[1]  # front and left (inner) wheels unloaded
+
+
 def test_float32_runs_and_agrees_with_float64():
     p32 = fw.paper_four_wheel_params(dtype=jnp.float32)
     s32, rec32 = _SHORT_RUN(p32, jnp.float32(1.0))
