@@ -57,7 +57,7 @@ def test_wheel_forces_enter_through_the_transpose_of_the_wheel_velocity_map():
 # Power balance
 
 
-def _power_balance(load_transfer: bool) -> float:
+def _power_balance(load_transfer: bool, classic: bool = False) -> float:
     """1 s of driving, braking and steering, RK4 at dt = 1e-4 s with the motor and slip work
     integrated by the same RK4 (augmented state). Returns |dT - W_motor - W_slip| / work."""
     dt, n = 1e-4, 10_000
@@ -72,9 +72,9 @@ def _power_balance(load_transfer: bool) -> float:
     def f(y, t):
         s, _ = y
         cmd = command(t)
-        forces = model.evaluate(P, ref, FLAT, law, cmd, s, load_transfer)
+        forces = model.evaluate(P, ref, FLAT, law, cmd, s, load_transfer, classic)
         motors, slip = model.power_terms(P, forces, s)
-        ds = model.rates(P, ref, FLAT, law, cmd, s, load_transfer)
+        ds = model.rates(P, ref, FLAT, law, cmd, s, load_transfer, classic)
         return ds, jnp.stack([motors, slip])
 
     def step(y, k):
@@ -97,9 +97,10 @@ def _power_balance(load_transfer: bool) -> float:
     return abs(dT - W_motor - W_slip) / (abs(W_motor) + abs(W_slip))
 
 
-@pytest.mark.parametrize("load_transfer", [False, True])
-def test_power_balance_rk4(load_transfer):
-    assert _power_balance(load_transfer) < 1e-6
+@pytest.mark.parametrize("load_transfer, classic", [(False, False), (True, False), (False, True)])
+def test_power_balance_rk4(load_transfer, classic):
+    """Measured 2.2e-10 of the work (paper tyre, with and without load transfer)."""
+    assert _power_balance(load_transfer, classic) < 1e-6
 
 
 # --------------------------------------------------------------------------------------------
@@ -306,6 +307,7 @@ def test_imex_is_second_order():
         s = imex(dt, int(round(T / dt)))
         err.append(float(jnp.max(jnp.abs(s.qd - exact.qd) / jnp.array([1, 1, 1, 10, 10, 3, 3]))))
     slope = np.polyfit(np.log(dts), np.log(err), 1)[0]
+    print(f"IMEX errors {err}, slope {slope:.3f}")
     assert 1.8 < slope < 2.2, (slope, err)
     assert err[2] < 1e-5  # and accurate at the 1 ms control period
 
