@@ -356,7 +356,7 @@ def test_simulate_four_wheel_bad_input_exits_2_with_one_line(tmp_path, capsys, a
 
 def test_imex_stable_and_accurate_with_a_stiff_force_loop():
     """Per-wheel force loop K_F = 200 (fast mode near (K_F + R) C_x R / (J_w V), 1e6-1e8 1/s):
-    IMEX at the 1 ms control period against IMEX at 1e-5 s, from rest and rolling; and the
+    IMEX at the 1 ms control period against IMEX at 2e-5 s, from rest and rolling; and the
     loop settles at its equilibrium traction K_F F_des / (K_F + R) (J_w w' is small)."""
     ref, law = fw.reference(P), fw.ForceLoop4(K_F=jnp.full(4, 200.0))
     cmd = _command([100.0, 100.0, 300.0, 300.0], [0.1, 0.1, 0.0, 0.0])
@@ -367,7 +367,7 @@ def test_imex_stable_and_accurate_with_a_stiff_force_loop():
         return jax.lax.fori_loop(0, n, lambda i, s: fw.imex_step(P, ref, FLAT, law, cmd, s, dt), s0)
 
     for v0, tol in ((0.0, 1.5e-3), (1.0, 1e-5)):
-        coarse, fine = run(v0, 1e-3, 200), run(v0, 1e-5, 20_000)
+        coarse, fine = run(v0, 1e-3, 200), run(v0, 2e-5, 10_000)
         rel = jnp.abs(coarse.qd - fine.qd) / (jnp.abs(fine.qd) + 1e-3)
         assert float(jnp.max(rel)) < tol, (v0, rel)
         F_x = model.evaluate(P, ref, FLAT, law, cmd, coarse).F_x
@@ -381,11 +381,12 @@ def test_imex_stable_and_accurate_with_a_stiff_force_loop():
 
 def test_cornering_log_identifies_C_y():
     """A 4 s log of the --excite program (torque steps, a friction-limit burst, a steering
-    sweep); Gauss-Newton on (log C_x, log C_y, log mu) over seven 0.5 s segments, each started
-    from the log's measured state, comparing only the motion channels (vx, vy, yaw_rate,
-    omega_*; the tyre-force channels would make C_y trivial). From C_y 40% low, C_x 30% and
-    mu 20% high, C_y comes back within 5% (the planar rover has no lateral dynamics, so it
-    cannot). Noise-free: this checks identifiability and the Jacobian, not a noise model."""
+    sweep); Levenberg-Marquardt on (log C_x, log C_y, log mu) over seven 0.5 s segments, each
+    started from the log's measured state, comparing only the motion channels (vx, vy,
+    yaw_rate, omega_*; the tyre-force channels would make C_y trivial). From C_y 40% low,
+    C_x 30% and mu 20% high: noise-free, all three come back to 1e-6 (identifiability and
+    the Jacobian); with 1% sensor noise on every channel, segment starts included, C_y comes
+    back within 5% (the planar rover has no lateral dynamics, so it cannot)."""
     from rover_jax.four_wheel.simulate import excitation
 
     rate, dt, D, seg = 100.0, 2e-3, 4.0, 50
@@ -404,11 +405,9 @@ def test_cornering_log_identifies_C_y():
     scale = y.std(axis=0)
     S = (len(t) - 1) // seg
     starts = 1 + seg * np.arange(S)  # segments start at a logged state, interval `start`
-    s0 = jax.tree_util.tree_map(lambda a: a[starts - 1], states)
     seg_in = jax.tree_util.tree_map(lambda a: jnp.stack([a[s:s + seg] for s in starts]), inputs)
-    y_seg = jnp.asarray(np.stack([y[s:s + seg] for s in starts]) / scale)
 
-    def residual(theta):
+    def residual(theta, s0, y_seg):
         p = P.replace(C_x=P.C_x * jnp.exp(theta[0]), C_y=P.C_y * jnp.exp(theta[1]),
                       mu=P.mu * jnp.exp(theta[2]))
 
@@ -418,22 +417,36 @@ def test_cornering_log_identifies_C_y():
 
         return (jax.vmap(one)(s0, seg_in) / jnp.asarray(scale) - y_seg).ravel()
 
-    res_jac = jax.jit(lambda th: (residual(th), jax.jacfwd(residual)(th)))
-    theta = jnp.log(jnp.array([1.3, 0.6, 1.2]))
-    lam = 1e-3
-    for _ in range(25):  # Levenberg-Marquardt, steps capped at 30% (log space)
-        r, J = (np.asarray(a) for a in res_jac(theta))
-        A, g = J.T @ J, J.T @ r
-        step = np.linalg.solve(A + lam * np.diag(np.diag(A)), g)
-        step *= min(1.0, 0.3 / np.max(np.abs(step)))
-        trial = theta - step
-        if np.sum(np.asarray(res_jac(trial)[0]) ** 2) < np.sum(r**2):
-            theta, lam = trial, lam / 10
-        else:
-            lam *= 10
-        if np.max(np.abs(step)) < 1e-8:
-            break
-    C_x, C_y, mu = np.exp(np.asarray(theta))  # estimates relative to the truth
-    print(f"estimates / truth: C_x {C_x:.6f}, C_y {C_y:.6f}, mu {mu:.6f}")
-    assert abs(C_y - 1.0) < 0.05, (C_x, C_y, mu)
-    assert abs(C_x - 1.0) < 0.05 and abs(mu - 1.0) < 0.05, (C_x, C_y, mu)
+    res_jac = jax.jit(lambda th, s0, ys: (residual(th, s0, ys),
+                                          jax.jacfwd(residual)(th, s0, ys)))
+
+    def fit(noise, seed=0):
+        rng = np.random.default_rng(seed)
+        y_meas = y + noise * scale * rng.standard_normal(y.shape)
+        s_meas = jax.tree_util.tree_map(lambda a: np.asarray(a)[starts - 1], states)
+        # the segment starts come from the (noisy) measured channels too
+        x_std = np.std(np.asarray(states.qd), axis=0)
+        qd0 = s_meas.qd + noise * x_std * rng.standard_normal(s_meas.qd.shape)
+        s0 = fw.FourWheelState(q=jnp.asarray(s_meas.q), qd=jnp.asarray(qd0),
+                               acc=jnp.asarray(s_meas.acc))
+        y_seg = jnp.asarray(np.stack([y_meas[s:s + seg] for s in starts]) / scale)
+        theta, lam = jnp.log(jnp.array([1.3, 0.6, 1.2])), 1e-3
+        for _ in range(25):  # Levenberg-Marquardt, steps capped at 30% (log space)
+            r, J = (np.asarray(a) for a in res_jac(theta, s0, y_seg))
+            A, g = J.T @ J, J.T @ r
+            step = np.linalg.solve(A + lam * np.diag(np.diag(A)), g)
+            step *= min(1.0, 0.3 / np.max(np.abs(step)))
+            trial = theta - step
+            if np.sum(np.asarray(res_jac(trial, s0, y_seg)[0]) ** 2) < np.sum(r**2):
+                theta, lam = trial, lam / 10
+            else:
+                lam *= 10
+            if np.max(np.abs(step)) < 1e-7:
+                break
+        return np.exp(np.asarray(theta))  # estimates relative to the truth
+
+    exact = fit(0.0)
+    noisy = fit(0.01)
+    print(f"estimates / truth (C_x, C_y, mu): noise-free {exact}, 1% noise {noisy}")
+    np.testing.assert_allclose(exact, 1.0, atol=1e-6)
+    assert abs(noisy[1] - 1.0) < 0.05, noisy
