@@ -19,6 +19,11 @@ API (wheel order fl, fr, rl, rr everywhere):
   log channels x, y, yaw, vx, vy, yaw_rate, omega_*, fx_*, fy_*, fz_*, torque_*, steer_*.
 - physics: `model.evaluate` (tyre forces, torques, accelerations), `model.rates`,
   `model.kinetic_energy`, `model.power_terms`, `model.wheel_velocities`.
+- command line: `rover-jax simulate --rover four-wheel` (`simulate.py`: --excite program,
+  --torque T_FL,T_FR,T_RL,T_RR with --steer D_F,D_R, --inputs LOG replay).
+
+Not built: the suspension corner per wheel (z, pitch, roll, susp_* of the log schema) and
+non-flat terrain; `identify`, `tune` and `montecarlo` do not take `--rover` yet.
 """
 
 from .actuators import ForceLoop4 as ForceLoop4, OpenLoop4 as OpenLoop4

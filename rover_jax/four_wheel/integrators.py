@@ -4,9 +4,10 @@ Stiffness. The wheel spins are as stiff as on the planar rover (rate R^2 C_x / (
 3e3 1/s at 1 m/s, times (K_F + R) / R under a force loop), so they are implicit. Unlike the
 planar chassis, whose slow forces (struts, gravity) dominate, every force on the body here
 is a tyre force, and near standstill those are stiff too: the side force is a lateral
-damper of rate 4 C_y / (m v_eps) = 1.3e3 1/s on the body and 4 C_y a^2 / (I_z v_eps)
-= 2.5e3 1/s on yaw, so an explicit body would sit at h * rate = 2.5 at dt = 1 ms, outside
-RK2's stability interval. Hence the whole velocity (body twist and spins) is implicit and
+damper of rate 4 C_y / (m v_eps) = 1.3e3 1/s on the body, and on yaw the side forces at
+a_i and the tractions at b_i give sum_i (C_y a_i^2 + C_x b_i^2) / (I_z v_eps) = 3.8e3 1/s,
+so an explicit body would sit at h * rate = 3.8 at dt = 1 ms, outside RK2's stability
+interval. Hence the whole velocity (body twist and spins) is implicit and
 only the positions and the load-transfer lag are explicit (IMEX partition by component,
 as the planar `imex_step`; ARS(2,2,2), second order, L-stable and stiffly accurate).
 
