@@ -301,7 +301,7 @@ def _recorder(load_transfer: bool):
 
 def closed_loop_rollout(params, gains: Gains, terrain: Terrain, trajectory: Trajectory,
                         duration: float, dt: float = 1e-3, *,
-                        config: FourWheelConfig | None = None, state0=None, substeps: int = 1,
+                        config: FourWheelConfig | None = None, state0=None, substeps: int = 2,
                         record: bool = True, record_every: int = 1, scheme: str = "imex",
                         ref=None) -> ClosedLoopResult:
     """Run the four-wheel two-layer controller for `duration` [s] at control period dt [s]
@@ -309,7 +309,11 @@ def closed_loop_rollout(params, gains: Gains, terrain: Terrain, trajectory: Traj
 
     duration, dt, substeps, record, record_every, scheme and the config's static fields are
     static; params, gains, terrain, trajectory and the limits may be traced, batched and
-    differentiated. state0 defaults to rest at the origin heading yaw 0. Records (every
+    differentiated. state0 defaults to rest at the origin heading yaw 0. substeps: integrator
+    steps per period; the default 2 (0.5 ms) because at 1 ms the IMEX step's spin/body solve
+    does not converge near standstill under the force loop once the wheels steer (measured:
+    loop torques chatter to 1e5 N m right after a start from rest; 2 substeps give 19 N m
+    peaks and 0.5 ms and 0.25 ms agree to 1e-6). Records (every
     record_every-th period, at its end): t, x, x_d, xd, force_des, delta, traction, lateral,
     normal_load, torque, omega, wrench, residual, utilisation.
     """
