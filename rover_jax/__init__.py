@@ -21,3 +21,5 @@ from .controller import (ControllerConfig as ControllerConfig, Gains as Gains,
 from . import trajectories as trajectories
 from . import four_wheel as four_wheel
 from .four_wheel import FOUR_WHEEL as FOUR_WHEEL
+from . import allocation as allocation
+from . import four_wheel_control as four_wheel_control
