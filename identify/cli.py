@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 import argparse
-import os
+import json
 import sys
 from importlib import resources
 
-from rover_jax import params as params_mod
-from rover_jax.logs import read_log
+import numpy as np
+
+from rover_jax.logs import read_log, sidecar_path
 from rover_jax.params import ParameterError
 
-from .fit import DEFAULT_FIT, fit_logs
+from . import rovers as rovers_mod
+from .data import terrain_for_log
+from .fit import fit_logs
 
 
 def example_log_path() -> str:
@@ -27,9 +30,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                     "standard errors, 95%% intervals and an identifiability report. "
                     "With no LOG it fits the example log shipped with the package.")
     p.add_argument("logs", nargs="*", metavar="LOG", help="log files (.csv, .npz, .parquet)")
-    p.add_argument("--fit", default=",".join(DEFAULT_FIT),
+    p.add_argument("--rover", choices=("planar", "four-wheel"), default=None,
+                   help="rover model that made the logs (default: what the logs' metadata "
+                        "says, else planar); four-wheel: the general-motion rover of MODEL.md 9")
+    planar, four = (",".join(r.default_fit) for r in (rovers_mod.PLANAR, rovers_mod.FOUR_WHEEL))
+    p.add_argument("--fit", default=None,
                    help="comma-separated parameters to fit, by MODEL.md symbol "
-                        f"(default {','.join(DEFAULT_FIT)})")
+                        f"(default {planar}; four-wheel: {four})")
     p.add_argument("--preset", default="paper", help="parameter preset (default paper)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="fix a parameter that is not fitted (repeatable)")
@@ -54,18 +61,48 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
+def _rover_in_metadata(path: str) -> str | None:
+    """The "rover" a log's sidecar names (as `rover-jax simulate` writes it), if any; a
+    sidecar that cannot be read is left for `read_log` to report."""
+    try:
+        with open(sidecar_path(path)) as fh:
+            meta = json.load(fh)
+    except (OSError, ValueError):
+        return None
+    return meta.get("rover") if isinstance(meta, dict) else None
+
+
+def _choose_rover(args, paths) -> rovers_mod.RoverID:
+    from rover_jax.cli import UsageError
+
+    if args.rover is not None:
+        return rovers_mod.get(args.rover)
+    named = {rovers_mod.get(k).name for k in map(_rover_in_metadata, paths) if k}
+    if len(named) > 1:
+        raise UsageError(f"the logs come from different rovers ({', '.join(sorted(named))}); "
+                         "fit them separately")
+    return rovers_mod.get(named.pop() if named else "planar")
+
+
 def run(args) -> int:
     from rover_jax.cli import UsageError
 
-    fit = tuple(s.strip() for s in args.fit.split(",") if s.strip())
+    if args.rover == "four-wheel" and not args.logs:
+        raise UsageError("the example log is the planar rover's; give a four-wheel LOG")
+    paths = args.logs or [example_log_path()]
+    rover = _choose_rover(args, paths)
+    pm = rover.params
+    fit = rover.default_fit if args.fit is None else tuple(
+        s.strip() for s in args.fit.split(",") if s.strip())
     if not fit:
         raise UsageError("--fit lists no parameter")
+    kind = "" if rover is rovers_mod.PLANAR else f"{rover.name} "
     for name in fit:
-        if name not in params_mod.PARAM_NAMES:
-            raise ParameterError(f"unknown parameter '{name}' in --fit "
-                                 f"(known: {', '.join(params_mod.PARAM_NAMES)})")
-    overrides = params_mod.parse_assignments(args.set)
-    init = params_mod.parse_assignments(args.init)
+        if name not in pm.PARAM_NAMES:
+            raise ParameterError(f"unknown {kind}parameter '{name}' in --fit "
+                                 f"(known: {', '.join(pm.PARAM_NAMES)})")
+    overrides = pm.parse_assignments(args.set)
+    init = pm.parse_assignments(args.init)
     clash = sorted(set(overrides) & set(fit))
     if clash:
         raise UsageError(f"--set fixes {', '.join(clash)}, which --fit also fits; use --init for a start value")
@@ -73,16 +110,23 @@ def run(args) -> int:
         raise UsageError(f"--holdout {args.holdout} must be in [0, 0.9)")
     if not args.dt > 0 or not args.segment > 0:
         raise UsageError("--dt and --segment must be positive")
-    paths = args.logs or [example_log_path()]
-    logs = [read_log(p) for p in paths]  # every log validated before any work
+    # Every log validated before any work (a planar log given as four-wheel is missing
+    # the torque_fl.. and steer_fl.. columns, and says so).
+    logs = [read_log(p, rover=rover.log_kind) for p in paths]
+    if rover is rovers_mod.FOUR_WHEEL:
+        for lg in logs:
+            if float(np.max(np.abs(np.asarray(terrain_for_log(lg, args.terrain).heights)))) > 0:
+                raise UsageError(f"{lg.path}: the four-wheel rover moves in the horizontal "
+                                 "plane; its terrain must be flat")
     truth = logs[0].meta.get("truth") if len(logs) == 1 else None
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))
-    say(f"rover-jax identify: {len(logs)} log(s), fitting {', '.join(fit)} "
-        f"(compiling the model and its Jacobian first)")
+    say(f"rover-jax identify: {len(logs)} log(s) of the {rover.name} rover, fitting "
+        f"{', '.join(fit)} (compiling the model and its Jacobian first)")
     result = fit_logs(logs, fit=fit, preset=args.preset, overrides=overrides, init=init,
                       terrain=args.terrain, dt=args.dt, segment_seconds=args.segment,
                       method=args.method, max_iter=args.max_iter, holdout=args.holdout,
-                      progress=lambda it, cost: say(f"  iteration {it}: cost {cost:.6g}"))
+                      progress=lambda it, cost: say(f"  iteration {it}: cost {cost:.6g}"),
+                      rover=rover)
     from . import report
 
     print(report.table(result, truth))

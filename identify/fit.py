@@ -21,16 +21,17 @@ from typing import Callable
 
 import numpy as np
 
-from rover_jax import params as params_mod
 from rover_jax.logs import Log
 from rover_jax.params import ParameterError
 
-from .data import build_segments, terrain_for_log
+from . import rovers as rovers_mod
+from .data import build_segments, check_logs, terrain_for_log
 from .problem import Problem
+from .rovers import RoverID
 from .solvers import SolveResult, levenberg_marquardt, optax_then_lbfgs
 from .uncertainty import Uncertainty, gauss_newton_uncertainty
 
-DEFAULT_FIT = ("K_F", "K_R", "C_F", "C_R", "C_x", "mu")
+DEFAULT_FIT = rovers_mod.PLANAR.default_fit  # the four-wheel rover's: rovers.FOUR_WHEEL
 # Rough noise level, as a fraction of a channel's spread, for the first pass when the log
 # does not say; the second pass replaces it by the residual RMS.
 _ROUGH_NOISE_FRACTION = 0.02
@@ -83,11 +84,13 @@ class FitResult:
         return out
 
 
-def _check_names(names):
+def _check_names(names, rover: RoverID = rovers_mod.PLANAR):
+    known = rover.params.PARAM_NAMES
+    kind = "" if rover is rovers_mod.PLANAR else f"{rover.name} "
     for n in names:
-        if n not in params_mod.PARAM_NAMES:
-            raise ParameterError(f"unknown parameter '{n}' in --fit "
-                                 f"(known: {', '.join(params_mod.PARAM_NAMES)})")
+        if n not in known:
+            raise ParameterError(f"unknown {kind}parameter '{n}' in --fit "
+                                 f"(known: {', '.join(known)})")
     if len(set(names)) != len(names):
         raise ParameterError("--fit lists a parameter twice")
 
@@ -107,25 +110,39 @@ def _noise_from_meta(logs, channels):
     return sig
 
 
-def fit_logs(logs: list[Log], fit: tuple[str, ...] = DEFAULT_FIT, preset: str = "paper",
+def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = "paper",
              overrides: dict | None = None, init: dict | None = None, terrain: str = "flat",
              dt: float = 1e-3, segment_seconds: float = 0.5, method: str = "lm",
              max_iter: int = 40, holdout: float = 0.0, noise: dict | None = None,
              scheme: str = "imex", progress: Callable | None = None,
-             chain_seconds: float = 4.0) -> FitResult:
-    """Fit `fit` parameters to `logs`; every other parameter stays at preset + overrides."""
+             chain_seconds: float = 4.0, rover: "str | RoverID | None" = None,
+             channels: tuple[str, ...] | None = None) -> FitResult:
+    """Fit `fit` parameters to `logs`; every other parameter stays at preset + overrides.
+
+    rover: "planar", "four-wheel" (identify/rovers.py), or None: the rover the logs'
+    metadata names (planar if none). fit None: the rover's default list. channels: the
+    measured columns compared (default: every column of the logs the rover's model predicts).
+    """
     t_start = time.perf_counter()
-    fit = tuple(fit)
-    _check_names(fit)
-    base = params_mod.preset(preset, overrides)
+    rover = rovers_mod.for_logs(logs) if rover is None else rovers_mod.get(rover)
+    check_logs(logs, rover)
+    pm = rover.params
+    fit = tuple(rover.default_fit if fit is None else fit)
+    _check_names(fit, rover)
+    base = pm.preset(preset, overrides)
     if init:
-        _check_names(tuple(init))
-        values = {**params_mod.to_dict(base), **{k: float(v) for k, v in init.items()}}
-        params_mod.validate(values)
-        base = params_mod.from_dict(values)
+        _check_names(tuple(init), rover)
+        values = {**pm.to_dict(base), **{k: float(v) for k, v in init.items()}}
+        pm.validate(values)
+        base = pm.from_dict(values)
     terrains = [terrain_for_log(lg, terrain) for lg in logs]
-    R = (float(base.R_F), float(base.R_R))
-    seg = build_segments(logs, terrains, segment_seconds, R, float(base.psi0))
+    if channels is not None:
+        unknown = [c for c in channels if c not in rover.outputs
+                   or not any(c in lg.columns for lg in logs)]
+        if unknown or not channels:
+            raise ParameterError(f"channels {', '.join(unknown) or '(none)'}: not measured "
+                                 f"outputs of the {rover.name} model in these logs")
+    seg = build_segments(logs, terrains, segment_seconds, base, channels, rover)
     log_dt = float(np.median(np.concatenate([np.diff(lg.t) for lg in logs])))
     substeps = max(1, int(round(log_dt / dt)))
     channels = seg.channels
@@ -165,20 +182,21 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] = DEFAULT_FIT, preset: str = 
 
     problem = Problem(seg, base, fit, sigma, substeps, scheme)
     P = problem.P
+    N = problem.N
     x0 = np.concatenate([np.zeros(P), seg.state_guess.ravel()])
     rows_per_seg = seg.mask[0].size
     n_data = S * rows_per_seg
     seg_of_row = np.repeat(np.arange(S), rows_per_seg)
-    cont_seg = np.repeat(problem.valid_next, 10)
+    cont_seg = np.repeat(problem.valid_next, N)
     train_rows = np.concatenate([np.nonzero(~validation[seg_of_row])[0],
                                  n_data + np.nonzero(~validation[cont_seg])[0]])
     val_rows = np.concatenate([np.nonzero(validation[seg_of_row])[0],
                                n_data + np.nonzero(validation[cont_seg])[0]])
-    state_cols = P + np.arange(10 * S).reshape(S, 10)
+    state_cols = P + np.arange(N * S).reshape(S, N)
     free_train = np.concatenate([np.arange(P), state_cols[~validation].ravel()])
 
     def rj(x):
-        return problem.residual_and_jacobian(x[:P], x[P:].reshape(S, 10))
+        return problem.residual_and_jacobian(x[:P], x[P:].reshape(S, N))
 
     res = None  # trial points are evaluated with their Jacobian (one compiled function)
 
@@ -208,7 +226,7 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] = DEFAULT_FIT, preset: str = 
         x_start = result.x
     if not noise_known:
         # Second pass: noise levels from the residual RMS of each channel.
-        pred = problem.predictions(result.x[:P], result.x[P:].reshape(S, 10))[0]
+        pred = problem.predictions(result.x[:P], result.x[P:].reshape(S, N))[0]
         m = seg.mask & ~validation[:, None, None]
         err = (pred - seg.y)
         rms = np.sqrt(np.array([np.sum((err[..., k] ** 2)[m[..., k]]) / max(m[..., k].sum(), 1)
@@ -222,13 +240,13 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] = DEFAULT_FIT, preset: str = 
     unc = gauss_newton_uncertainty(result.jacobian, result.residual, P, fit,
                                    problem.values(x[:P]), noise_known)
 
-    pred, _ = problem.predictions(x[:P], x[P:].reshape(S, 10))
+    pred, _ = problem.predictions(x[:P], x[P:].reshape(S, N))
     validation_rms = {}
     if validation.any():
         free_val = state_cols[validation].ravel()
         vres = levenberg_marquardt(rj, res, x, free_val, val_rows, max_iter=15)
         x_val = vres.x
-        pred_val, _ = problem.predictions(x_val[:P], x_val[P:].reshape(S, 10))
+        pred_val, _ = problem.predictions(x_val[:P], x_val[P:].reshape(S, N))
         m = seg.mask & validation[:, None, None]
         validation_rms = _rms(pred_val, seg.y, m, channels)
         x = np.where(np.isin(np.arange(len(x)), free_val), x_val, x)

@@ -1,15 +1,16 @@
 """The identification problem in JAX: weighted residuals of all segments and their Jacobian.
 
 Unknowns: theta = log(p / p_ref) for every fitted parameter (positivity by construction;
-the model never sees a negative stiffness) and the 10 initial states of every segment.
+the model never sees a negative stiffness) and the N initial states of every segment (N =
+the rover's `state_size`, identify/rovers.py; 10 for both rovers).
 Residuals: (model - measurement) / sigma for every counted sample and channel, and the
-continuity mismatch (next segment's start - this segment's end) / CONTINUITY_SCALE.
+continuity mismatch (next segment's start - this segment's end) / continuity scale.
 
 The Jacobian comes from forward-mode autodiff in one vmapped `jvp`: one tangent per fitted
-parameter, and ten for the segment states. Segments are independent rollouts, so a tangent
+parameter, and N for the segment states. Segments are independent rollouts, so a tangent
 that moves state component i of *every* segment at once yields the columns of all S
-segments for that component (a colouring of the block-diagonal structure): P + 10 tangent
-rollouts give the whole (P + 10 S)-column Jacobian.
+segments for that component (a colouring of the block-diagonal structure): P + N tangent
+rollouts give the whole (P + N S)-column Jacobian.
 """
 
 from __future__ import annotations
@@ -21,62 +22,65 @@ import jax.numpy as jnp
 import numpy as np
 
 from rover_jax import terrain as terrain_mod
-from rover_jax.actuators import OpenLoop
-from rover_jax.model import State
-from rover_jax.params import Params
-from rover_jax.rollout import Inputs, measurements, rollout
-from rover_jax.statics import static_equilibrium
+from rover_jax.rollout import Inputs, rollout
 
-from .data import CONTINUITY_SCALE, Segments
+from .data import Segments
+from .rovers import RoverID
 
 
-def _state_from_vector(v) -> State:
-    zero = jnp.zeros_like(v[0])
-    q = jnp.stack([v[0], v[1], v[2], v[3], zero, zero])
-    return State(q=q, qd=v[4:10])
-
-
-def _vector_from_state(s: State):
-    return jnp.concatenate([s.q[:4], s.qd])
-
-
-def _params(base: Params, names, ref_values, theta) -> Params:
+def _params(base, names, ref_values, theta):
     return base.replace(**{n: ref_values[i] * jnp.exp(theta[i]) for i, n in enumerate(names)})
 
 
-def _segment_outputs(theta, states, ref_values, base, terrains, inputs, names, channels,
-                     substeps, scheme):
-    """Model outputs (S, L + 1, C) of every segment and its end state (S, 10)."""
+def _keep_state(params, ref, terrain, law, command, state):
+    return state
+
+
+def _segment_outputs(theta, states, ref_values, base, terrains, inputs, u_sample, names,
+                     channels, substeps, scheme, rover):
+    """Model outputs (S, L + 1, C) of every segment and its end state (S, N)."""
     params = _params(base, names, ref_values, theta)
-    ref = static_equilibrium(params)
-    law = OpenLoop()
+    model = rover.rover
+    ref = model.reference(params)
+    law = model.default_law()
 
-    def one(terrain, inp, x0):
-        s0 = _state_from_vector(x0)
-        first = measurements(params, ref, terrain, law, inp.u[0], s0)
-        end, _, rec = rollout(params, terrain, s0, inp, law=law, substeps=substeps,
-                              scheme=scheme, ref=ref)
+    def one(terrain, inp, u_s, x0):
+        s0 = rover.state_from_vector(x0)
+        first = model.measurements(params, ref, terrain, law, u_s[0], s0)
+        if not rover.outputs_use_command:
+            # Measured under the command held just before each sample, which these outputs
+            # do not depend on: recorded inside the rollout, no states stored.
+            end, _, rec = rollout(params, terrain, s0, inp, law=law, substeps=substeps,
+                                  scheme=scheme, ref=ref, rover=model)
+        else:
+            # Each sample measured under its own log row's command (the one held from that
+            # sample on), as the simulator writes a row: the four-wheel tyre forces depend on
+            # the steering angle at that instant, not on the one held just before.
+            end, _, ends = rollout(params, terrain, s0, inp, law=law, substeps=substeps,
+                                   scheme=scheme, record=_keep_state, ref=ref, rover=model)
+            rec = jax.vmap(lambda s, u: model.measurements(params, ref, terrain, law, u, s))(
+                ends, u_s[1:])
         pred = jnp.stack([jnp.concatenate([first[c][None], rec[c]]) for c in channels], -1)
-        return pred, _vector_from_state(end)
+        return pred, rover.vector_from_state(end)
 
-    return jax.vmap(one)(terrains, inputs, states)
+    return jax.vmap(one)(terrains, inputs, u_sample, states)
 
 
-_STATIC = ("names", "channels", "substeps", "scheme")
+_STATIC = ("names", "channels", "substeps", "scheme", "rover")
 # Module-level jits, so every Problem of the same shapes (a refit, a bootstrap, a test)
 # reuses one compiled program.
 _outputs_jit = jax.jit(_segment_outputs, static_argnames=_STATIC)
 
 
 @functools.partial(jax.jit, static_argnames=_STATIC)
-def _tangents_jit(theta, states, ref_values, base, terrains, inputs, names, channels,
-                  substeps, scheme):
-    P, S = theta.shape[0], states.shape[0]
-    d_theta = jnp.concatenate([jnp.eye(P), jnp.zeros((10, P))])
-    d_states = jnp.concatenate([jnp.zeros((P, S, 10)),
-                                jnp.broadcast_to(jnp.eye(10)[:, None, :], (10, S, 10))])
-    f = lambda th, st: _segment_outputs(th, st, ref_values, base, terrains, inputs, names,
-                                        channels, substeps, scheme)
+def _tangents_jit(theta, states, ref_values, base, terrains, inputs, u_sample, names, channels,
+                  substeps, scheme, rover):
+    P, S, N = theta.shape[0], states.shape[0], states.shape[1]
+    d_theta = jnp.concatenate([jnp.eye(P), jnp.zeros((N, P))])
+    d_states = jnp.concatenate([jnp.zeros((P, S, N)),
+                                jnp.broadcast_to(jnp.eye(N)[:, None, :], (N, S, N))])
+    f = lambda th, st: _segment_outputs(th, st, ref_values, base, terrains, inputs, u_sample,
+                                        names, channels, substeps, scheme, rover)
     primal, tangents = jax.vmap(lambda a, b: jax.jvp(f, (theta, states), (a, b)))(d_theta, d_states)
     return jax.tree_util.tree_map(lambda a: a[0], primal), tangents
 
@@ -84,10 +88,13 @@ def _tangents_jit(theta, states, ref_values, base, terrains, inputs, names, chan
 class Problem:
     """Residuals and Jacobian of a multiple-shooting fit over stacked segments."""
 
-    def __init__(self, segments: Segments, base: Params, fit_names: tuple[str, ...],
+    def __init__(self, segments: Segments, base, fit_names: tuple[str, ...],
                  sigma: np.ndarray, substeps: int, scheme: str = "imex",
                  continuity_weight: float = 1.0):
         self.seg = segments
+        self.rover: RoverID = segments.rover
+        self.N = self.rover.state_size
+        self.continuity_scale = np.asarray(self.rover.continuity_scale, dtype=float)
         self.base = base
         self.names = tuple(fit_names)
         self.ref_values = np.array([float(getattr(base, n)) for n in self.names])
@@ -104,13 +111,14 @@ class Problem:
         self._terrains = jax.tree_util.tree_map(lambda a: a[segments.terrain_index], terrains)
         self._inputs = Inputs(t=jnp.asarray(segments.t), dt=jnp.asarray(segments.dt),
                               u=jnp.asarray(segments.u))
+        self._u_sample = jnp.asarray(segments.u_sample)
         self._static = dict(names=self.names, channels=tuple(segments.channels),
-                            substeps=self.substeps, scheme=self.scheme)
+                            substeps=self.substeps, scheme=self.scheme, rover=self.rover)
         self._compiled_jvps = False
 
     def _args(self, theta, states):
         return (jnp.asarray(theta), jnp.asarray(states), jnp.asarray(self.ref_values),
-                self.base, self._terrains, self._inputs)
+                self.base, self._terrains, self._inputs, self._u_sample)
 
     def _outputs(self, theta, states):
         return _outputs_jit(*self._args(theta, states), **self._static)
@@ -122,7 +130,7 @@ class Problem:
         return _segment_outputs(*self._args(theta, states), **self._static)
 
     # -- parameters ------------------------------------------------------------------------
-    def params(self, theta) -> Params:
+    def params(self, theta):
         return _params(self.base, self.names, jnp.asarray(self.ref_values), theta)
 
     def values(self, theta) -> np.ndarray:
@@ -141,45 +149,45 @@ class Problem:
 
     def _assemble_residual(self, pred, end, states):
         data = ((pred - self.seg.y) * self._weights()).ravel()
-        cont = ((states[self.next_index] - end[self.valid_next]) / CONTINUITY_SCALE
+        cont = ((states[self.next_index] - end[self.valid_next]) / self.continuity_scale
                 * self.continuity_weight).ravel()
         return np.concatenate([data, cont])
 
     def residual_and_jacobian(self, theta, states):
-        """Residual vector r and dense Jacobian dr/d(theta, states) (states flattened S x 10)."""
+        """Residual vector r and dense Jacobian dr/d(theta, states) (states flattened S x N)."""
         states = np.asarray(states)
         (pred, end), (dpred, dend) = self._jvps(jnp.asarray(theta), jnp.asarray(states))
         self._compiled_jvps = True
         pred, end, dpred, dend = map(np.asarray, (pred, end, dpred, dend))
         r = self._assemble_residual(pred, end, states)
-        P, S = self.P, self.S
+        P, S, N = self.P, self.S, self.N
         w = self._weights()
         rows_per_seg = w[0].size
         n_data = S * rows_per_seg
-        n_cont = len(self.valid_next) * 10
-        J = np.zeros((n_data + n_cont, P + 10 * S))
+        n_cont = len(self.valid_next) * N
+        J = np.zeros((n_data + n_cont, P + N * S))
         # Data rows: parameters, then each segment's own state block.
-        Jd = dpred * w[None]  # (P + 10, S, L + 1, C)
+        Jd = dpred * w[None]  # (P + N, S, L + 1, C)
         J[:n_data, :P] = Jd[:P].reshape(P, -1).T
-        block = Jd[P:].reshape(10, S, rows_per_seg)  # (10, S, rows)
+        block = Jd[P:].reshape(N, S, rows_per_seg)  # (N, S, rows)
         for j in range(S):
-            J[j * rows_per_seg:(j + 1) * rows_per_seg, P + 10 * j:P + 10 * (j + 1)] = block[:, j].T
+            J[j * rows_per_seg:(j + 1) * rows_per_seg, P + N * j:P + N * (j + 1)] = block[:, j].T
         # Continuity rows: (states[next] - end[j]) / scale.
-        scale = CONTINUITY_SCALE / self.continuity_weight
+        scale = self.continuity_scale / self.continuity_weight
         for k, (j, nxt) in enumerate(zip(self.valid_next, self.next_index)):
-            rows = slice(n_data + 10 * k, n_data + 10 * (k + 1))
+            rows = slice(n_data + N * k, n_data + N * (k + 1))
             J[rows, :P] = -dend[:P, j, :].T / scale[:, None]
-            J[rows, P + 10 * j:P + 10 * (j + 1)] = -dend[P:, j, :].T / scale[:, None]
-            J[rows, P + 10 * nxt:P + 10 * (nxt + 1)] += np.diag(1.0 / scale)
+            J[rows, P + N * j:P + N * (j + 1)] = -dend[P:, j, :].T / scale[:, None]
+            J[rows, P + N * nxt:P + N * (nxt + 1)] += np.diag(1.0 / scale)
         return r, J
 
     def residual_jax(self, x):
         """The full residual vector as a JAX function of x = (theta, states.ravel())."""
-        theta, states = x[:self.P], x[self.P:].reshape(self.S, 10)
+        theta, states = x[:self.P], x[self.P:].reshape(self.S, self.N)
         pred, end = self._segment_outputs(theta, states)
         w = jnp.asarray(self._weights())
         data = ((pred - jnp.asarray(self.seg.y)) * w).ravel()
-        cont = ((states[self.next_index] - end[self.valid_next]) / CONTINUITY_SCALE
+        cont = ((states[self.next_index] - end[self.valid_next]) / self.continuity_scale
                 * self.continuity_weight).ravel()
         return jnp.concatenate([data, cont])
 

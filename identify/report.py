@@ -74,7 +74,7 @@ def figures(result: FitResult, out_dir: str) -> list[str]:
     prob = result.problem
     seg = prob.seg
     S = prob.S
-    pred, _ = prob.predictions(result.x[:prob.P], result.x[prob.P:].reshape(S, 10))
+    pred, _ = prob.predictions(result.x[:prob.P], result.x[prob.P:].reshape(S, prob.N))
     t_samples = np.concatenate([seg.t[:, :1], seg.t + seg.dt], axis=1)  # (S, L + 1)
     channels = seg.channels
     first = seg.log_index == 0

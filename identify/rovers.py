@@ -1,0 +1,248 @@
+"""What identification needs to know about each rover: one small description per model.
+
+The fit (data.py, problem.py, fit.py, cli.py, report.py) is written once against
+`RoverID`; a rover brings
+
+- `rover`: its `rover_jax.rollout.Rover` (step, static reference, measurements, actuator law);
+- `params`: its parameter module (PARAM_NAMES, preset, validate, from_dict, to_dict,
+  parse_assignments), so `--fit`, `--set` and `--init` take its MODEL.md symbols;
+- the segment state vector: `state_size` numbers a multiple-shooting segment starts from (the
+  states that enter the dynamics), `state_from_vector` / `vector_from_state` to and from the
+  model's state, and `continuity_scale` per component;
+- `guess_states(log, starts, params)`: first guesses of segment start states from the
+  measured columns;
+- `inputs` (the log columns replayed as the held command, in command order), `outputs` (the
+  log columns the model predicts; a fit compares those a log has), `default_fit`, and `log_kind`
+  (what `rover_jax.logs.read_log` and the simulator's metadata "rover" call it).
+
+`PLANAR` (MODEL.md 1-8) and `FOUR_WHEEL` (MODEL.md 9, planar-motion model without load
+transfer) are the two; `get(name)` accepts "planar", "four-wheel" or "four_wheel".
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import jax.numpy as jnp
+import numpy as np
+
+from rover_jax import four_wheel as fw_mod
+from rover_jax import params as planar_params
+from rover_jax.four_wheel import params as fw_params
+from rover_jax.four_wheel.model import FourWheelState
+from rover_jax.logs import PLANAR_INPUTS, PLANAR_OUTPUTS
+from rover_jax.model import State
+from rover_jax.params import ParameterError
+from rover_jax.rollout import PLANAR as PLANAR_ROVER
+from rover_jax.rollout import Rover
+
+
+# eq=False: hashed by identity, so a description is a static argument of the jitted
+# residual functions (its continuity scale is an array) and each rover compiles once.
+@dataclasses.dataclass(frozen=True, eq=False)
+class RoverID:
+    """A rover as the identification sees it (see the module docstring)."""
+
+    name: str  # command-line name: "planar", "four-wheel"
+    log_kind: str  # rover_jax.logs kind and simulate's metadata "rover": "planar", "four_wheel"
+    rover: Rover
+    params: object  # module: PARAM_NAMES, preset, validate, from_dict, to_dict, parse_assignments
+    state_size: int
+    state_from_vector: Callable  # (state_size,) -> the model's state
+    vector_from_state: Callable  # the model's state -> (state_size,)
+    state_names: tuple[str, ...]  # one per vector component (for messages and reports)
+    continuity_scale: np.ndarray  # (state_size,) [SI]
+    guess_states: Callable  # (log, starts, params) -> (len(starts), state_size)
+    inputs: tuple[str, ...]
+    outputs: tuple[str, ...]
+    default_fit: tuple[str, ...]
+    required_inputs: Callable  # log meta -> the input columns a log must have
+    # Whether a measured output depends on the held command (four-wheel: the tyre forces on
+    # the steering angle), so each sample must be measured under its own row's command.
+    outputs_use_command: bool = False
+
+
+# Segment starts slower than this [m/s] are guessed at rest (see the guesses below).
+_REST_SPEED = 0.05
+
+
+def _integrated_position(log, pos: str, rate: str) -> np.ndarray | None:
+    """A position channel rebuilt from its (usually much less noisy) rate, offset to match the
+    measured positions in the least-squares sense; None unless both are logged."""
+    cols, t = log.columns, log.t
+    if pos not in cols or rate not in cols:
+        return None
+    v = cols[rate]
+    integral = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(t))])
+    return integral + np.mean(cols[pos] - integral)
+
+
+# ---------------------------------------------------------------------------------------------
+# Planar rover (MODEL.md 1-8)
+
+_PLANAR_STATES = ("x", "z", "pitch", "arm", "vx", "vz", "pitch_rate", "arm_rate",
+                  "omega_f", "omega_r")
+
+
+def _planar_from_vector(v) -> State:
+    # The ten states that enter the dynamics; wheel spin angles do not.
+    zero = jnp.zeros_like(v[0])
+    q = jnp.stack([v[0], v[1], v[2], v[3], zero, zero])
+    return State(q=q, qd=v[4:10])
+
+
+def _planar_to_vector(s: State):
+    return jnp.concatenate([s.q[:4], s.qd])
+
+
+def _planar_guess(log, starts: np.ndarray, params) -> np.ndarray:
+    """Initial states from the measurements where they exist, else from neighbours."""
+    R = (float(params.R_F), float(params.R_R))
+    psi0 = float(params.psi0)
+    cols = log.columns
+    t = log.t
+    out = np.zeros((len(starts), 10))
+
+    def deriv(name):
+        return np.gradient(cols[name], t) if name in cols else None
+
+    for k, name in enumerate(_PLANAR_STATES):
+        if name in ("omega_f", "omega_r"):
+            continue
+        if name in cols:
+            out[:, k] = cols[name][starts]
+            continue
+        base = {"vx": "x", "vz": "z", "pitch_rate": "pitch", "arm_rate": "arm"}.get(name)
+        if base is not None and base in cols:
+            out[:, k] = deriv(base)[starts]
+        elif name == "arm":
+            out[:, k] = psi0
+    # Position: the terrain under the wheels depends on X to a fraction of a bump, while a
+    # position sensor is often far noisier than a speed sensor (with the simulator's
+    # relative noise, 0.1 m against 0.01 m/s on the example log). A segment started a bump
+    # away stalls in a wrong minimum, so X is guessed from the integrated speed, offset to
+    # match the measured positions in the least-squares sense.
+    x = _integrated_position(log, "x", "vx")
+    if x is not None:
+        out[:, 0] = x[starts]
+    # Wheel spin: rolling without slip at the measured ground speed. A measured spin rate is
+    # a worse first guess: at low speed its noise alone means large slip, where the tyre
+    # force saturates and its gradient vanishes, and the fit can stall there; from zero slip
+    # (the linear tyre range) it moves to the true slip, saturated or not.
+    # Below the slip regularisation speed even a small speed error is a large slip (at
+    # 1 cm/s, 20% with v_eps = 5 cm/s); a start that slow is taken as rolling from rest.
+    if "vx" in cols or "x" in cols:
+        speed = np.where(np.abs(out[:, 4]) < _REST_SPEED, 0.0, out[:, 4])
+        out[:, 4] = speed
+        out[:, 8], out[:, 9] = speed / R[0], speed / R[1]
+    else:
+        for k, name in ((8, "omega_f"), (9, "omega_r")):
+            if name in cols:
+                out[:, k] = cols[name][starts]
+    return out
+
+
+def _planar_required(meta) -> tuple[str, ...]:
+    return tuple(c for c in PLANAR_INPUTS if not (c == "torque_arm" and meta.get("arm_locked")))
+
+
+PLANAR = RoverID(
+    name="planar", log_kind="planar", rover=PLANAR_ROVER, params=planar_params,
+    state_size=10, state_from_vector=_planar_from_vector, vector_from_state=_planar_to_vector,
+    state_names=_PLANAR_STATES,
+    # Scale of a continuity mismatch between segments, per state [SI]: the size of a
+    # discrepancy that counts as one standard deviation of the penalty.
+    continuity_scale=np.array([1e-3, 1e-4, 1e-4, 1e-4, 1e-3, 1e-3, 1e-3, 1e-3, 1e-2, 1e-2]),
+    guess_states=_planar_guess, inputs=PLANAR_INPUTS, outputs=PLANAR_OUTPUTS,
+    default_fit=("K_F", "K_R", "C_F", "C_R", "C_x", "mu"), required_inputs=_planar_required,
+)
+
+
+# ---------------------------------------------------------------------------------------------
+# Four-wheel rover (MODEL.md 9): body in the horizontal plane
+
+_WHEELS = fw_mod.WHEELS
+_FW_STATES = ("x", "y", "yaw", "vx", "vy", "yaw_rate") + tuple(f"omega_{w}" for w in _WHEELS)
+
+
+def _fw_from_vector(v) -> FourWheelState:
+    # X, Y, yaw, their world-frame rates and the four spin rates; the spin angles do not
+    # enter the dynamics, and the lagged acceleration is zero without load transfer (the
+    # only four-wheel model identified here).
+    zero = jnp.zeros_like(v[0])
+    q = jnp.stack([v[0], v[1], v[2], zero, zero, zero, zero])
+    return FourWheelState(q=q, qd=v[3:10], acc=jnp.stack([zero, zero]))
+
+
+def _fw_to_vector(s: FourWheelState):
+    return jnp.concatenate([s.q[:3], s.qd])
+
+
+def _fw_guess(log, starts: np.ndarray, params) -> np.ndarray:
+    """Pose from the rates integrated (as the planar X), rates as measured (else the
+    derivative of the pose), spins rolling without slip at each wheel's own forward speed
+    over ground (body twist and steering angle at the start, eq 38), for the reason the
+    planar guess gives; measured spin rates only where the log has no body velocity."""
+    cols, t = log.columns, log.t
+    out = np.zeros((len(starts), 10))
+    for k, (pos, rate) in enumerate((("x", "vx"), ("y", "vy"), ("yaw", "yaw_rate"))):
+        integrated = _integrated_position(log, pos, rate)
+        if integrated is not None:
+            out[:, k] = integrated[starts]
+        elif pos in cols:
+            out[:, k] = cols[pos][starts]
+        if rate in cols:
+            out[:, 3 + k] = cols[rate][starts]
+        elif pos in cols:
+            out[:, 3 + k] = np.gradient(cols[pos], t)[starts]
+    if any(c in cols for c in ("x", "y", "vx", "vy")):
+        rest = np.hypot(out[:, 3], out[:, 4]) < _REST_SPEED
+        out[rest, 3:6] = 0.0
+        delta = np.stack([cols[f"steer_{w}"][starts] for w in _WHEELS], axis=1)
+        V, _ = fw_mod.model.wheel_velocities(params, out[:, 2:3], out[:, 3:6].T[..., None],
+                                             delta)
+        out[:, 6:10] = np.asarray(V) / np.asarray(fw_mod.model.radii(params))
+    else:
+        for i, w in enumerate(_WHEELS):
+            if f"omega_{w}" in cols:
+                out[:, 6 + i] = cols[f"omega_{w}"][starts]
+    return out
+
+
+FOUR_WHEEL = RoverID(
+    name="four-wheel", log_kind="four_wheel", rover=fw_mod.FOUR_WHEEL, params=fw_params,
+    state_size=10, state_from_vector=_fw_from_vector, vector_from_state=_fw_to_vector,
+    state_names=_FW_STATES,
+    # As the planar scales: 1 mm of position, 1e-4 rad of heading, 1 mm/s, 1e-3 rad/s of yaw
+    # rate and 1e-2 rad/s of wheel spin count as one standard deviation of the penalty.
+    continuity_scale=np.array([1e-3, 1e-3, 1e-4, 1e-3, 1e-3, 1e-3, 1e-2, 1e-2, 1e-2, 1e-2]),
+    guess_states=_fw_guess, inputs=fw_mod.INPUTS, outputs=fw_mod.OUTPUTS,
+    default_fit=("C_x", "C_y", "mu"), required_inputs=lambda meta: fw_mod.INPUTS,
+    outputs_use_command=True,
+)
+
+ROVERS = {"planar": PLANAR, "four-wheel": FOUR_WHEEL, "four_wheel": FOUR_WHEEL}
+
+
+def get(rover: "str | RoverID | None") -> RoverID:
+    """The description for a name ("planar", "four-wheel", "four_wheel"); None: planar."""
+    if rover is None:
+        return PLANAR
+    if isinstance(rover, RoverID):
+        return rover
+    if rover not in ROVERS:
+        raise ParameterError(f"unknown rover '{rover}' (known: planar, four-wheel)")
+    return ROVERS[rover]
+
+
+def for_logs(logs) -> RoverID:
+    """The rover that made the logs, from their metadata ("rover", as `rover-jax simulate`
+    writes it), else from the kind they were read as; planar when nothing says. Raises
+    ParameterError if the logs disagree."""
+    kinds = {str(lg.meta.get("rover") or getattr(lg, "rover", "planar")) for lg in logs}
+    kinds = {get(k).name for k in kinds} if kinds else {"planar"}
+    if len(kinds) > 1:
+        raise ParameterError(f"the logs come from different rovers ({', '.join(sorted(kinds))}); "
+                             "fit them separately or name one with --rover")
+    return get(kinds.pop())
