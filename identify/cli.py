@@ -22,6 +22,15 @@ def example_log_path() -> str:
     return str(resources.files("rover_jax") / "data" / "example_log.csv")
 
 
+class _RoverDefault(str):
+    """--fit's default: the planar list as text (what a script reading the parser's default
+    sees), replaced by the chosen rover's own list when --fit is not given (argparse keeps a
+    string default object as it is, so `is` tells the two apart)."""
+
+
+_FIT_DEFAULT = _RoverDefault(",".join(rovers_mod.PLANAR.default_fit))
+
+
 def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "identify", help="fit suspension and tyre parameters to logs",
@@ -33,10 +42,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--rover", choices=("planar", "four-wheel"), default=None,
                    help="rover model that made the logs (default: what the logs' metadata "
                         "says, else planar); four-wheel: the general-motion rover of MODEL.md 9")
-    planar, four = (",".join(r.default_fit) for r in (rovers_mod.PLANAR, rovers_mod.FOUR_WHEEL))
-    p.add_argument("--fit", default=None,
+    p.add_argument("--fit", default=_FIT_DEFAULT,
                    help="comma-separated parameters to fit, by MODEL.md symbol "
-                        f"(default {planar}; four-wheel: {four})")
+                        f"(default {_FIT_DEFAULT}; four-wheel: "
+                        f"{','.join(rovers_mod.FOUR_WHEEL.default_fit)})")
     p.add_argument("--preset", default="paper", help="parameter preset (default paper)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="fix a parameter that is not fitted (repeatable)")
@@ -92,7 +101,7 @@ def run(args) -> int:
     paths = args.logs or [example_log_path()]
     rover = _choose_rover(args, paths)
     pm = rover.params
-    fit = rover.default_fit if args.fit is None else tuple(
+    fit = rover.default_fit if args.fit is _FIT_DEFAULT else tuple(
         s.strip() for s in args.fit.split(",") if s.strip())
     if not fit:
         raise UsageError("--fit lists no parameter")
