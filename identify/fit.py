@@ -1,5 +1,9 @@
 """Fit parameters to logs: the orchestration behind `rover-jax identify`.
 
+Written once for every rover: what differs between the planar and the four-wheel rover
+(model, parameter names, segment state, initial-state guesses, continuity scales, input and
+measured columns, default --fit) is the rover's description in identify/rovers.py.
+
 1. Cut every log into multiple-shooting segments whose initial states are unknowns too,
    first guessed from the measurements (so a poor parameter guess cannot make a long
    rollout diverge: each segment lasts a couple of seconds).
@@ -80,6 +84,7 @@ class FitResult:
         out["identifiability"] = {"singular_values": u.singular_values.tolist(),
                                   "statements": u.statements}
         out["method"] = self.method
+        out["rover"] = self.problem.rover.name
         out["seconds"] = float(self.seconds)
         return out
 

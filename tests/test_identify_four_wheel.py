@@ -125,6 +125,7 @@ def test_cli_writes_the_interfaces_json(motion_log, tmp_path, capsys):
         assert lo <= TRUTH[name] <= hi, (name, entry)
     assert set(result["rms"]) == set(MOTION)
     assert isinstance(result["converged"], bool) and isinstance(result["iterations"], int)
+    assert result["rover"] == "four-wheel"
 
 
 def test_bad_input_exits_2_with_one_line_naming_file_and_column(tmp_path, capsys):
