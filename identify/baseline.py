@@ -17,8 +17,14 @@ SciPy difference it:
   continuity links), so SciPy groups structurally orthogonal columns (Curtis-Powell-Reid)
   and needs about P + 2 * (state size) evaluations per Jacobian (the fair baseline).
 
-Both use x_scale='jac' (the analogue of the Marquardt diagonal scaling of our solver) and our
-solver's tolerances (ftol 1e-6 on the relative cost change, xtol 1e-9). The continuation
+Both use x_scale='jac' (the analogue of the Marquardt diagonal scaling of our solver) and
+our solver's tolerances (ftol 1e-6 on the relative cost change, xtol 1e-9).
+
+Known behaviour (measured, see tests/test_identify_baseline.py): on a 3 s synthetic log the
+sparse variant stops (ftol, or xtol with SciPy's default tolerances; also with tighter lsmr
+tolerances or x_scale=1) at a cost well above the optimum our solver reaches (2631 and 2362
+against 2329.58), with the parameters several standard deviations away; the optimum itself
+is the same (our optimum is stationary for the finite-difference problem). The continuation
 stages keep their iteration budgets (max_nfev = the stage's max_iter); the final stage runs
 until SciPy's own tests stop it (max_nfev=None, SciPy's default 100 n), so the baseline is
 not cut short of the optimum. `max_seconds` bounds a whole fit: past it the fit stops and
@@ -37,8 +43,10 @@ import numpy as np
 from . import fit as fit_mod
 from .solvers import SolveResult
 
-FTOL = 1e-6  # as identify.solvers.levenberg_marquardt
-XTOL = 1e-9
+# Our solver's stopping tests (identify.solvers.levenberg_marquardt); gtol is SciPy's default.
+# SciPy's defaults (ftol = xtol = 1e-8) do not change the outcome on the 3 s test log: trf
+# with the sparse (lsmr) subproblem solver stops on xtol instead, at the same point.
+FTOL, XTOL, GTOL = 1e-6, 1e-9, 1e-8
 
 
 @dataclasses.dataclass
@@ -109,7 +117,9 @@ def jacobian_sparsity(problem, rows, free):
 class _ScipySolver:
     """Stands in for `levenberg_marquardt` inside fit_logs (same call signature)."""
 
-    def __init__(self, jac, deadline, progress, final_max_nfev):
+    def __init__(self, jac, deadline, progress, final_max_nfev, tols, extra):
+        self.tols = tols
+        self.extra = extra
         self.jac = jac
         self.deadline = deadline
         self.progress = progress
@@ -159,8 +169,9 @@ class _ScipySolver:
         # validation refit run to SciPy's own convergence tests.
         final = problem.continuity_weight >= 1.0
         max_nfev = (self.final_max_nfev if final else int(max_iter))
-        kw = dict(jac="2-point", method="trf", x_scale="jac", ftol=FTOL, xtol=XTOL,
-                  max_nfev=max_nfev, callback=callback)
+        kw = dict(jac="2-point", method="trf", x_scale="jac", max_nfev=max_nfev,
+                  callback=callback, **self.tols)
+        kw.update(self.extra)
         if self.jac == "sparse":
             kw["jac_sparsity"] = jacobian_sparsity(problem, rows, free)
         try:
@@ -195,7 +206,9 @@ def _solver_replaced(solver):
 
 
 def fit_logs_scipy(logs, jac: str = "sparse", max_seconds: float | None = None,
-                   final_max_nfev: int | None = None, progress=None, **fit_kwargs
+                   final_max_nfev: int | None = None, progress=None, ftol: float = FTOL,
+                   xtol: float = XTOL, gtol: float = GTOL, least_squares_options=None,
+                   **fit_kwargs
                    ) -> BaselineResult:
     """`fit_logs(logs, **fit_kwargs)` with every Levenberg-Marquardt solve replaced by
     `scipy.optimize.least_squares(method='trf', jac='2-point')`, dense or with
@@ -206,7 +219,8 @@ def fit_logs_scipy(logs, jac: str = "sparse", max_seconds: float | None = None,
         raise ValueError("the baseline replaces the 'lm' solver")
     t0 = time.perf_counter()
     deadline = t0 + max_seconds if max_seconds is not None else float("inf")
-    solver = _ScipySolver(jac, deadline, progress, final_max_nfev)
+    solver = _ScipySolver(jac, deadline, progress, final_max_nfev,
+                          dict(ftol=ftol, xtol=xtol, gtol=gtol), dict(least_squares_options or {}))
     fit_kwargs.pop("progress", None)
     result, finished, message = None, True, "finished"
     with _solver_replaced(solver):

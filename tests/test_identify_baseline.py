@@ -1,0 +1,145 @@
+"""The benchmark's SciPy baseline solves the same problem as our fit, and the optax
+Adam + L-BFGS path (`rover-jax identify --method lbfgs`) works.
+
+One short synthetic log (3 s, 1% sensor noise, `rover-jax simulate --excite` on ISO 8608
+class C ground, as in test_identify.py); two parameters fitted (K_F, C_x), the rest fixed at
+the truth, from the preset (40% and 32% off).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+
+import numpy as np
+import pytest
+
+from rover_jax.cli import main
+from rover_jax.logs import read_log
+
+from identify.baseline import fit_logs_scipy, jacobian_sparsity
+from identify.fit import fit_logs
+
+TRUTH = dict(K_F=20500.0, K_R=21000.0, C_F=2050.0, C_R=4100.0, C_x=22000.0, mu=0.65)
+FIT = ("K_F", "C_x")
+FIXED = {k: v for k, v in TRUTH.items() if k not in FIT}
+KW = dict(fit=FIT, overrides=FIXED, holdout=0.0, max_iter=30)
+
+
+@pytest.fixture(scope="module")
+def log_path(tmp_path_factory):
+    path = tmp_path_factory.mktemp("baseline") / "short.csv"
+    sets = ",".join(f"{k}={v}" for k, v in TRUTH.items())
+    rc = main(["simulate", "--excite", "--duration", "3", "--rate", "100",
+               "--terrain", "iso8608:C,7", "--set", sets, "--noise", "0.01",
+               "--seed", "5", "--out", str(path), "--quiet"])
+    assert rc == 0
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def ours(log_path):
+    return fit_logs([read_log(log_path)], **KW)
+
+
+def _cost(problem, x, rows):
+    r = problem.residual(x[:problem.P], x[problem.P:].reshape(problem.S, -1))[rows]
+    return 0.5 * float(r @ r)
+
+
+def test_sparsity_pattern_covers_the_jacobian(ours):
+    """The structure handed to SciPy contains every non-zero of the autodiff Jacobian
+    (otherwise grouped differences would be wrong, silently)."""
+    p = ours.problem
+    p.continuity_weight = 1.0
+    rows, free = ours.train_rows, np.arange(len(ours.x))
+    _, J = p.residual_and_jacobian(ours.x[:p.P], ours.x[p.P:].reshape(p.S, -1))
+    pattern = jacobian_sparsity(p, rows, free).toarray()
+    assert not np.any((J[rows] != 0) & ~pattern)
+    assert pattern.mean() < 0.5  # and is sparse: the point of the exercise
+
+
+def test_our_optimum_is_the_optimum_of_the_fd_problem(ours):
+    """SciPy (trf, grouped 2-point differences of the same compiled residual) started at
+    our optimum finds nothing materially better: the two solvers share the optimum.
+    Tolerance: a point whose cost is within dc of the minimum c* has its parameters within
+    sqrt(2 dc) noise standard deviations (cost = c* + 0.5 sum((d theta_i / sigma_i)^2), with
+    sigma_i the Gauss-Newton std our fit reports from the log's 1% noise). Allowing
+    dc = 1e-6 c* (our stopping test; c* ~ 2300 here) gives 0.07 sigma_i; we allow 0.1 sigma_i.
+    Measured: a finite-difference Gauss-Newton step from our optimum lowers the cost by
+    4e-4 (2e-7 relative) and moves C_x by 0.02 sigma."""
+    from scipy.optimize import least_squares
+
+    p, rows = ours.problem, ours.train_rows
+    p.continuity_weight = 1.0
+    free = np.arange(len(ours.x))
+
+    def fun(x):
+        return p.residual(x[:p.P], x[p.P:].reshape(p.S, -1))[rows]
+
+    c0 = _cost(p, ours.x, rows)
+    out = least_squares(fun, ours.x, jac="2-point", method="trf", x_scale="jac",
+                        jac_sparsity=jacobian_sparsity(p, rows, free), max_nfev=5,
+                        ftol=1e-12, xtol=1e-12, gtol=1e-12)
+    moved = np.abs(p.values(out.x[:p.P]) - ours.values) / ours.uncertainty.std
+    print(f"\ncost {c0:.6f} -> {out.cost:.6f}; moved / std", dict(zip(FIT, moved)))
+    assert c0 - out.cost <= 1e-6 * c0
+    assert np.all(moved <= 0.1)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="SciPy trf with jac_sparsity stalls short of the optimum "
+                   "from the preset (measured: cost 2630.7 against 2329.58, C_x 21212 against "
+                   "22027, 3.7 std; also with SciPy's default tolerances, lsmr atol=btol=1e-12, "
+                   "or x_scale=1 (cost 2362))")
+def test_scipy_sparse_fd_reaches_our_optimum(log_path, ours):
+    """Tolerance: both solvers stop at a relative cost change of 1e-6. Near the optimum the
+    cost is c* + 0.5 sum((d theta_i / sigma_i)^2) with c* about half the number of residual
+    rows (about 2000 here), so stopping 1e-6 * c* early leaves a parameter within
+    sqrt(2e-6 c*) ~ 0.06 of its noise standard deviation sigma_i (the Gauss-Newton std our
+    fit reports, from the 1% noise of the log). We allow 0.25 sigma_i: far below the
+    statistical error (the two fits are of one noise realisation, so they share it), far
+    above what an optimiser's stopping leaves."""
+    base = fit_logs_scipy([read_log(log_path)], jac="sparse", max_seconds=600, **KW)
+    assert base.finished and base.fit.converged, base.message
+    std = ours.uncertainty.std
+    gap = np.abs(base.values - ours.values)
+    rel = gap / ours.values
+    print("\nours", dict(zip(FIT, ours.values)), "scipy", dict(zip(FIT, base.values)),
+          "gap / std", dict(zip(FIT, gap / std)), "std / value", dict(zip(FIT, std / ours.values)),
+          f"scipy {base.iterations} it, {base.njev} jac, {base.n_residual_evals} evals")
+    assert np.all(gap <= 0.25 * std), (gap, std)
+    assert np.all(rel < 0.01)
+    p, rows = ours.problem, ours.train_rows
+    p.continuity_weight = 1.0
+    c_ours, c_base = _cost(p, ours.x, rows), _cost(p, base.x, rows)
+    print(f"cost ours {c_ours:.6f} scipy {c_base:.6f}")
+    assert abs(c_ours - c_base) <= 1e-5 * c_ours + 1e-3
+    # both near the truth (1% noise): the problem solved is the intended one
+    for i, n in enumerate(FIT):
+        assert abs(base.values[i] / TRUTH[n] - 1) < 0.05, n
+
+
+@pytest.mark.slow
+def test_identify_method_lbfgs_lowers_cost_and_moves_to_truth(log_path, tmp_path, capsys):
+    """`--method lbfgs` (optax Adam, then L-BFGS with zoom line search, reverse-mode
+    gradients). Slow: every continuation stage compiles the reverse-mode gradient of the
+    rollouts anew (three jitted functions per stage), tens of minutes on a 2-core CPU."""
+    out = tmp_path / "lbfgs.json"
+    sets = ",".join(f"{k}={v}" for k, v in FIXED.items())
+    rc = main(["identify", log_path, "--method", "lbfgs", "--fit", ",".join(FIT),
+               "--set", sets, "--holdout", "0", "--no-plots", "--json", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    costs = [float(c) for c in re.findall(r"iteration \d+: cost (\S+)", err)]
+    stages = [i for i, line in enumerate(re.findall(r"iteration (\d+):", err)) if line == "0"]
+    res = json.loads(out.read_text())["parameters"]
+    print("\nlbfgs", {n: (res[n]["start"], res[n]["value"]) for n in FIT},
+          "stage starts", [costs[i] for i in stages], "last", costs[-1])
+    # cost lowered within the final stage (full continuity weight; earlier stages use a
+    # looser weight, so their costs are not comparable)
+    last_stage = costs[stages[-1]:]
+    assert np.isfinite(last_stage[-1]) and last_stage[-1] < last_stage[0]
+    for n in FIT:
+        start, value = res[n]["start"], res[n]["value"]
+        assert abs(value - TRUTH[n]) < 0.5 * abs(start - TRUTH[n]), (n, start, value)
