@@ -24,7 +24,14 @@ Known behaviour (measured, see tests/test_identify_baseline.py): on a 3 s synthe
 sparse variant stops (ftol, or xtol with SciPy's default tolerances; also with tighter lsmr
 tolerances or x_scale=1) at a cost well above the optimum our solver reaches (2631 and 2362
 against 2329.58), with the parameters several standard deviations away; the optimum itself
-is the same (our optimum is stationary for the finite-difference problem). The continuation
+is the same (our optimum is stationary for the finite-difference problem).
+
+Jacobian accuracy (measured at that optimum): the autodiff Jacobian of `Problem` disagrees
+with finite differences of the same residual by 13% (relative column norm) in the C_x column,
+and by 1.1% in one state column (the pitch of the first segment). Both are steady over steps
+of 1.5e-8 to 1e-4, so the differences are right and the autodiff tangent is not. Other
+columns agree to 1e-5 to 1e-3. This probably explains why our LM needs many iterations.
+It may also be why it stops above the dense baseline's cost on the 6 s benchmark slice. The continuation
 stages keep their iteration budgets (max_nfev = the stage's max_iter); the final stage runs
 until SciPy's own tests stop it (max_nfev=None, SciPy's default 100 n), so the baseline is
 not cut short of the optimum. `max_seconds` bounds a whole fit: past it the fit stops and
