@@ -36,6 +36,13 @@ _DELTA = 1.0 - 1.0 / (2.0 * _GAMMA)
 NEWTON_ITERATIONS = 12
 _COUPLING_SWEEPS = 3
 _SWEEP_ITERATIONS = 4
+# Stages 2-3 and the coupling sweeps are traced once (a scan / fori_loop) but unrolled when
+# lowered: XLA on CPU then fuses across them instead of copying the loop carry (the
+# Kinematics pytree) every iteration. Measured on the 2-core machine: a batch-4096 float32
+# open-loop rollout ran 1.7x faster, and the identification Jacobian (16 tangents) compiled
+# in 55 s instead of 236 s and ran 4.7x faster than with rolled loops.
+_UNROLL_STAGES = 2
+_UNROLL_SWEEPS = 2
 
 
 def _spin_rate_fn(params, kin, law, command, classic):
@@ -147,7 +154,8 @@ def _implicit_stage(params, ref, terrain, law, command, q, qbd_explicit, base, h
     # (the coupling moves it by ~1%) and need a few iterations each.
     carry = sweep((guess, jnp.zeros_like(guess), react_guess, kin), NEWTON_ITERATIONS)
     carry = jax.lax.fori_loop(0, _COUPLING_SWEEPS - 1,
-                              lambda k, c: sweep(c, _SWEEP_ITERATIONS), carry)
+                              lambda k, c: sweep(c, _SWEEP_ITERATIONS), carry,
+                              unroll=_UNROLL_SWEEPS)
     omega, spin_acc, react, kin = carry
     return omega, spin_acc, qbd_explicit + h * react, kin, Lc, react
 
@@ -202,7 +210,7 @@ def imex_step(params, ref, terrain, law, command, state: State, dt, classic: boo
 
     zero4 = jnp.zeros_like(qbd_n)
     init = (jnp.zeros_like(qd), zero4, zero4, jnp.zeros_like(w_n), w_n)
-    _, (qs, dqs) = jax.lax.scan(stage, init, coeffs)
+    _, (qs, dqs) = jax.lax.scan(stage, init, coeffs, unroll=_UNROLL_STAGES)
     # Stage 3 is the new state (both tableaus are stiffly accurate).
     return State(qs[1], dqs[1])
 
