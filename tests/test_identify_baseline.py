@@ -143,3 +143,25 @@ def test_identify_method_lbfgs_lowers_cost_and_moves_to_truth(log_path, tmp_path
     for n in FIT:
         start, value = res[n]["start"], res[n]["value"]
         assert abs(value - TRUTH[n]) < 0.5 * abs(start - TRUTH[n]), (n, start, value)
+
+
+def test_optax_then_lbfgs_solves_a_small_least_squares_problem():
+    """The solver behind --method lbfgs, on a cheap problem (an exponential fit, one unknown
+    held fixed): with optax 0.2.9's L-BFGS API it must reach the exact least-squares optimum
+    (noise-free data), and leave the fixed unknown alone."""
+    import jax.numpy as jnp
+
+    from identify.solvers import optax_then_lbfgs
+
+    t = jnp.linspace(0.0, 2.0, 40)
+    y = 1.5 * jnp.exp(-0.7 * t)
+
+    def loss(x):
+        return 0.5 * jnp.sum((x[0] * jnp.exp(-x[1] * t) - y) ** 2) + 0.0 * x[2]
+
+    x0 = np.array([1.0, 0.2, 3.0])
+    out = optax_then_lbfgs(loss, x0, np.array([0, 1]))
+    print("\n", out.x, out.cost, out.iterations, out.converged)
+    assert out.cost < 1e-10 * float(loss(jnp.asarray(x0)))
+    np.testing.assert_allclose(out.x[:2], [1.5, 0.7], rtol=1e-5)
+    assert out.x[2] == 3.0
