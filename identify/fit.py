@@ -40,7 +40,18 @@ DEFAULT_FIT = rovers_mod.PLANAR.default_fit  # the four-wheel rover's: rovers.FO
 # does not say; the second pass replaces it by the residual RMS.
 _ROUGH_NOISE_FRACTION = 0.02
 # (continuity weight, iteration budget) of the continuation stages before the final one.
-_CONTINUATION = ((0.01, 6), (0.1, 6), (1.0, None))
+_CONTINUATION = ((0.01, 6), (0.1, 6), (1.0, 10))
+# The continuation stages use a Huber loss with this threshold [noise std]: a segment that
+# a poor early parameter guess sends into the wrong basin of its own initial state (a wheel
+# that breaks loose in the model but not in the log, or the reverse) then pulls on the
+# parameters like a few outliers, not like hundreds of 10-sigma residuals.
+_HUBER_K = 3.0
+# After the robust stages, a training segment whose data RMS [noise std] is still above this
+# is restarted from its measured first guess with the parameters held (a states-only fit);
+# the restart is kept where it fits that segment better. Then the plain least-squares fit
+# (whose Gauss-Newton covariance is the reported uncertainty) runs from there.
+_RESTART_RMS = 2.0
+_RESTART_ITERATIONS = 10
 
 
 @dataclasses.dataclass
@@ -62,6 +73,8 @@ class FitResult:
     train_rows: np.ndarray
     validation_segments: np.ndarray
     method: str
+    # (segment, data RMS before, after) [noise std] of every segment restarted from its guess
+    restarted: list = dataclasses.field(default_factory=list)
 
     def as_json(self) -> dict:
         u = self.uncertainty
@@ -84,6 +97,8 @@ class FitResult:
         out["identifiability"] = {"singular_values": u.singular_values.tolist(),
                                   "statements": u.statements}
         out["method"] = self.method
+        out["restarted_segments"] = [{"segment": s, "rms_before": a, "rms_after": b}
+                                     for s, a, b in self.restarted]
         out["rover"] = self.problem.rover.name
         out["seconds"] = float(self.seconds)
         return out
@@ -204,11 +219,12 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
         return problem.residual_and_jacobian(x[:P], x[P:].reshape(S, N))
 
     res = None  # trial points are evaluated with their Jacobian (one compiled function)
+    rj_huber = _huber(rj, _HUBER_K)
 
-    def solve(x_init, free, rows, iters):
+    def solve(x_init, free, rows, iters, robust=False):
         if method == "lm":
-            return levenberg_marquardt(rj, res, x_init, free, rows, max_iter=iters,
-                                       progress=progress)
+            return levenberg_marquardt(rj_huber if robust else rj, res, x_init, free, rows,
+                                       max_iter=iters, progress=progress)
         if method == "lbfgs":
             loss = problem.loss_function(rows)
             out = optax_then_lbfgs(loss, x_init, free, progress=progress)
@@ -225,10 +241,34 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     x_start = x0
     for weight, iters in _CONTINUATION:
         problem.continuity_weight = weight
-        result = solve(x_start, free_train, train_rows, iters if weight < 1.0 else max_iter)
+        result = solve(x_start, free_train, train_rows, min(iters, max_iter), robust=True)
         iterations += result.iterations
         history += result.history
         x_start = result.x
+
+    def segment_rms(x):
+        r = np.asarray(rj(x)[0])[:n_data].reshape(S, rows_per_seg)
+        counted = np.maximum(seg.mask.reshape(S, -1).sum(1), 1)
+        return np.sqrt(np.sum(r * r, axis=1) / counted)
+
+    restarted = []
+    if method == "lm":
+        rms_seg = segment_rms(x_start)
+        bad = np.nonzero((rms_seg > _RESTART_RMS) & ~validation)[0]
+        if bad.size:
+            cols = state_cols[bad].ravel()
+            x_try = x_start.copy()
+            x_try[cols] = seg.state_guess[bad].ravel()
+            out = levenberg_marquardt(rj, res, x_try, cols, train_rows,
+                                      max_iter=_RESTART_ITERATIONS)
+            iterations += out.iterations
+            rms_new = segment_rms(out.x)
+            for s in bad[rms_new[bad] < rms_seg[bad]]:
+                x_start[state_cols[s]] = out.x[state_cols[s]]
+                restarted.append((int(s), float(rms_seg[s]), float(rms_new[s])))
+    result = solve(x_start, free_train, train_rows, max_iter)
+    iterations += result.iterations
+    history += result.history
     if not noise_known:
         # Second pass: noise levels from the residual RMS of each channel.
         pred = problem.predictions(result.x[:P], result.x[P:].reshape(S, N))[0]
@@ -263,7 +303,22 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
                      noise_known=noise_known, converged=result.converged, iterations=iterations,
                      seconds=time.perf_counter() - t_start, history=history, problem=problem,
                      x=x, train_rows=train_rows, validation_segments=np.nonzero(validation)[0],
-                     method=method)
+                     method=method, restarted=restarted)
+
+
+def _huber(rj, k):
+    """(r, J) -> (phi(r), phi'(r) J) with phi(r) = r for |r| <= k and
+    sign(r) sqrt(k (2|r| - k)) beyond (C^1 at k): least squares on phi(r) minimises the Huber
+    loss of r, and Gauss-Newton on it is iteratively reweighted least squares."""
+
+    def f(x):
+        r, J = rj(x)
+        a = np.abs(r)
+        big = a > k
+        s = np.sqrt(k * (2.0 * np.maximum(a, k) - k))
+        return np.where(big, np.sign(r) * s, r), J * np.where(big, k / s, 1.0)[:, None]
+
+    return f
 
 
 def _rms(pred, y, mask, channels):
