@@ -94,7 +94,14 @@ def _choose_rover(args, paths) -> rovers_mod.RoverID:
 
 
 def run(args) -> int:
+    import jax
+
     from rover_jax.cli import UsageError
+
+    # Identification runs in float64: the multiple-shooting normal equations (stiff
+    # continuity rows beside noise-weighted data rows) are far too ill-conditioned for
+    # float32 Jacobians, and the reported intervals are only as good as their arithmetic.
+    jax.config.update("jax_enable_x64", True)
 
     if args.rover == "four-wheel" and not args.logs:
         raise UsageError("the example log is the planar rover's; give a four-wheel LOG")
