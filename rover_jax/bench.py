@@ -52,11 +52,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "bench", help="performance benchmark (throughput, gradients, NumPy baseline)",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true",
-                   help="reduced set: batches 1 and 64, 100-step horizons, no gradient or "
-                        "memory measurement (the gradient's compile alone takes over a "
-                        "minute on a small CPU); under a minute")
+                   help="reduced set: batches 1 and 64 (closed loop at 64 only), 100-step "
+                        "horizons, no gradient, memory or identification measurement (the "
+                        "gradient's compile alone takes over a minute on a small CPU); under "
+                        "a minute")
     p.add_argument("--grad", action="store_true",
                    help="with --quick: also measure grad_over_forward (slow to compile)")
+    p.add_argument("--identify", action="store_true",
+                   help="with --quick: also time the full identification of the example log "
+                        "(minutes; the full mode always does)")
     p.add_argument("--batches", default=None, metavar="B,B,...",
                    help="override the batch sizes")
     p.add_argument("--dtypes", default=",".join(DTYPES), metavar="D,D",
@@ -282,7 +286,7 @@ def _parse_list(text, cast, what):
 
 def run(args) -> int:
     jax.config.update("jax_enable_x64", True)
-    cfg = dict(QUICK if args.quick else FULL)
+    cfg = dict(QUICK if args.quick else FULL, quick=bool(args.quick))
     if args.batches is not None:
         cfg["batches"] = tuple(_parse_list(args.batches, int, "--batches"))
         if min(cfg["batches"]) < 1:
@@ -304,7 +308,10 @@ def run(args) -> int:
                                                                         cfg["steps"])
     closed = {}
     for d in dtypes:
-        rates = measure_closed_loop(d, cfg["batches"], cfg["steps"])
+        # --quick measures the closed loop at its largest batch only (each batch size is
+        # one more compilation, most of the quick run's minute).
+        closed_batches = cfg["batches"][-1:] if args.quick else cfg["batches"]
+        rates = measure_closed_loop(d, closed_batches, cfg["steps"])
         if rates is not None:
             closed[d] = rates
     if closed:
@@ -316,7 +323,7 @@ def run(args) -> int:
         result["grad_over_forward"] = grad_by_dtype.get("float64", next(iter(grad_by_dtype.values())))
     result["compile_s"] = compile_by_dtype.get("float64", next(iter(compile_by_dtype.values())))
     memory = measure_memory() if cfg["memory"] else None
-    identify_s = measure_identify()
+    identify_s = measure_identify() if (not args.quick or args.identify) else None
     if identify_s is not None:
         result["identify_s"] = identify_s
     wall = time.perf_counter() - wall
@@ -334,7 +341,7 @@ def run(args) -> int:
 def _print_table(result, compile_by_dtype, grad_by_dtype, memory, wall, cfg) -> None:
     out = sys.stdout
     np_rate = result["numpy_steps_per_s"]
-    print(f"rover-jax bench ({'quick' if cfg is not FULL and cfg['batches'] == QUICK['batches'] else 'full'}; "
+    print(f"rover-jax bench ({'quick' if cfg.get('quick') else 'full'}; "
           f"dt = {DT:g} s, {cfg['steps']} steps, terrain {TERRAIN}, device {jax.devices()[0]})",
           file=out)
     print(f"{'':10s}{'batch':>8s}{'open loop':>16s}{'closed loop':>16s}{'vs numpy':>12s}", file=out)

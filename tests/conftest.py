@@ -1,4 +1,6 @@
+import json
 import os
+import sys
 
 import jax
 
@@ -10,3 +12,16 @@ _CACHE = os.environ.setdefault("ROVER_JAX_CACHE", os.path.join(os.path.dirname(_
                                                                ".pytest_cache", "xla"))
 jax.config.update("jax_compilation_cache_dir", os.path.abspath(_CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+
+# The notebooks run in a kernel of this interpreter: a kernelspec written here and put first
+# on JUPYTER_PATH (which outranks the user's and the environment's), so a stale user-level
+# "python3" kernelspec pointing at another environment cannot hijack the notebook tests.
+_KERNELS = os.path.join(os.path.abspath(os.path.join(os.path.dirname(__file__), "..",
+                                                     ".pytest_cache")), "jupyter")
+os.makedirs(os.path.join(_KERNELS, "kernels", "python3"), exist_ok=True)
+with open(os.path.join(_KERNELS, "kernels", "python3", "kernel.json"), "w",
+          encoding="utf-8") as _fh:
+    json.dump({"argv": [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],
+               "display_name": "Python 3 (rover-jax tests)", "language": "python"}, _fh)
+os.environ["JUPYTER_PATH"] = os.pathsep.join(
+    [_KERNELS] + [p for p in os.environ.get("JUPYTER_PATH", "").split(os.pathsep) if p])
