@@ -20,10 +20,11 @@ API (wheel order fl, fr, rl, rr everywhere):
 - physics: `model.evaluate` (tyre forces, torques, accelerations), `model.rates`,
   `model.kinetic_energy`, `model.power_terms`, `model.wheel_velocities`.
 - command line: `rover-jax simulate --rover four-wheel` (`simulate.py`: --excite program,
-  --torque T_FL,T_FR,T_RL,T_RR with --steer D_F,D_R, --inputs LOG replay).
+  --torque T_FL,T_FR,T_RL,T_RR with --steer D_F,D_R, --inputs LOG replay) and
+  `rover-jax identify --rover four-wheel LOG` (identify/rovers.py).
 
 Not built: the suspension corner per wheel (z, pitch, roll, susp_* of the log schema) and
-non-flat terrain; `identify`, `tune` and `montecarlo` do not take `--rover` yet.
+non-flat terrain; `tune` and `montecarlo` do not take `--rover` yet.
 """
 
 from .actuators import ForceLoop4 as ForceLoop4, OpenLoop4 as OpenLoop4
