@@ -288,6 +288,28 @@ def _replay_schedule(log, duration: float | None, dt: float):
     return t, dts, max(substeps, 1), n
 
 
+def log_columns(t, rows, inputs, outputs, noise: float, seed: int):
+    """The log's columns from a run's records, with Gaussian sensor noise of `noise` times
+    each measured column's spread (its std goes to the metadata). A run that diverged is
+    bad input (exit 2), not a log with NaN in it."""
+    bad = [c for c in outputs if not np.all(np.isfinite(rows[c]))]
+    if bad:
+        k = int(np.flatnonzero(~np.isfinite(rows[bad[0]]))[0])
+        raise UsageError(f"the simulation diverged at t = {t[k]:g} s (column {bad[0]}); try a "
+                         f"smaller --dt or --scheme imex")
+    columns = {"t": t}
+    columns.update({c: rows[c] for c in inputs})
+    columns.update({c: rows[c] for c in outputs})
+    rng = np.random.default_rng([int(seed), 2])
+    noise_std = {}
+    for c in outputs:
+        std = float(noise * np.std(columns[c]))
+        noise_std[c] = std
+        if std > 0:
+            columns[c] = columns[c] + rng.normal(0.0, std, size=columns[c].shape)
+    return columns, noise_std
+
+
 def run(args) -> int:
     jax.config.update("jax_enable_x64", True)
     for name in ("--dt", "--rate", "--duration"):
@@ -360,22 +382,8 @@ def run(args) -> int:
                          progress=progress)
     wall = time.perf_counter() - wall
 
-    bad = [c for c in PLANAR_OUTPUTS if not np.all(np.isfinite(rows[c]))]
-    if bad:
-        k = int(np.flatnonzero(~np.isfinite(rows[bad[0]]))[0])
-        raise UsageError(f"the simulation diverged at t = {t[k]:g} s (column {bad[0]}); try a "
-                         f"smaller --dt or --scheme imex")
-
-    columns = {"t": t}
-    columns.update({c: rows[c] for c in PLANAR_INPUTS})
-    columns.update({c: rows[c] for c in PLANAR_OUTPUTS})
-    rng = np.random.default_rng([int(args.seed), 2])
-    noise_std = {}
-    for c in PLANAR_OUTPUTS:
-        std = float(args.noise * np.std(columns[c]))
-        noise_std[c] = std
-        if std > 0:
-            columns[c] = columns[c] + rng.normal(0.0, std, size=columns[c].shape)
+    columns, noise_std = log_columns(t, rows, PLANAR_INPUTS, PLANAR_OUTPUTS, args.noise,
+                                     args.seed)
 
     truth = to_dict(params)
     meta = {

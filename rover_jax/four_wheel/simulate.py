@@ -20,7 +20,7 @@ import numpy as np
 
 from ..cli import UsageError
 from ..logs import _si_unit, read_log, write_log
-from ..simulate import (CHUNK_SECONDS, _plot, _replay_schedule, _uniform_schedule,
+from ..simulate import (CHUNK_SECONDS, _plot, log_columns, _replay_schedule, _uniform_schedule,
                         _write_json, run_intervals)
 from ..terrain import parse_terrain_spec
 from .model import WHEELS
@@ -136,22 +136,7 @@ def run_four_wheel(args) -> int:
                          scheme=args.scheme, servo=False, chunk=chunk, progress=progress,
                          rover=FOUR_WHEEL)
     wall = time.perf_counter() - wall
-    bad = [c for c in OUTPUTS if not np.all(np.isfinite(rows[c]))]
-    if bad:
-        k = int(np.flatnonzero(~np.isfinite(rows[bad[0]]))[0])
-        raise UsageError(f"the simulation diverged at t = {t[k]:g} s (column {bad[0]}); try a "
-                         f"smaller --dt or --scheme imex")
-
-    columns = {"t": t}
-    columns.update({c: rows[c] for c in INPUTS})
-    columns.update({c: rows[c] for c in OUTPUTS})
-    rng = np.random.default_rng([int(args.seed), 2])
-    noise_std = {}
-    for c in OUTPUTS:
-        std = float(args.noise * np.std(columns[c]))
-        noise_std[c] = std
-        if std > 0:
-            columns[c] = columns[c] + rng.normal(0.0, std, size=columns[c].shape)
+    columns, noise_std = log_columns(t, rows, INPUTS, OUTPUTS, args.noise, args.seed)
 
     truth = to_dict(params)
     meta = {
