@@ -288,6 +288,33 @@ def _replay_schedule(log, duration: float | None, dt: float):
     return t, dts, max(substeps, 1), n
 
 
+def log_metadata(args, truth, overrides, terrain_spec, dt, substeps, rate, duration, noise_std,
+                 program, columns, **extra) -> dict:
+    """The sidecar of a simulated log: what made it (preset, overrides, the full truth, terrain,
+    steps, noise, seed, inputs) and each column's unit; `extra` adds rover-specific keys."""
+    return {
+        "generator": "rover-jax simulate",
+        **{k: v for k, v in extra.items() if k == "rover"},
+        "preset": args.preset,
+        "overrides": overrides,
+        "parameters": truth,
+        "truth": truth,
+        "terrain": terrain_spec,
+        "dt": dt,
+        "substeps": substeps,
+        "rate": rate,
+        "duration": duration,
+        "v0": float(args.v0),
+        "seed": int(args.seed),
+        "noise": float(args.noise),
+        "noise_std": noise_std,
+        "scheme": args.scheme,
+        "inputs": program,
+        **{k: v for k, v in extra.items() if k != "rover"},
+        "units": {c: _si_unit(c) for c in columns},
+    }
+
+
 def log_columns(t, rows, inputs, outputs, noise: float, seed: int):
     """The log's columns from a run's records, with Gaussian sensor noise of `noise` times
     each measured column's spread (its std goes to the metadata). A run that diverged is
@@ -386,26 +413,9 @@ def run(args) -> int:
                                      args.seed)
 
     truth = to_dict(params)
-    meta = {
-        "generator": "rover-jax simulate",
-        "preset": args.preset,
-        "overrides": overrides,
-        "parameters": truth,
-        "truth": truth,
-        "terrain": terrain_spec,
-        "dt": dt,
-        "substeps": substeps,
-        "rate": rate,
-        "duration": duration,
-        "v0": float(args.v0),
-        "seed": int(args.seed),
-        "noise": float(args.noise),
-        "noise_std": noise_std,
-        "scheme": args.scheme,
-        "inputs": program,
-        "arm_servo": {"K": SERVO_K, "D": SERVO_D} if servo else None,
-        "units": {c: _si_unit(c) for c in columns},
-    }
+    meta = log_metadata(args, truth, overrides, terrain_spec, dt, substeps, rate, duration,
+                        noise_std, program, columns,
+                        arm_servo={"K": SERVO_K, "D": SERVO_D} if servo else None)
     summary = _summary(columns, truth, duration, wall, args.out)
     if args.out is not None:
         write_log(args.out, columns, meta)

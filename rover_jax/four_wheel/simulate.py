@@ -19,9 +19,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..cli import UsageError
-from ..logs import _si_unit, read_log, write_log
-from ..simulate import (CHUNK_SECONDS, _plot, log_columns, _replay_schedule, _uniform_schedule,
-                        _write_json, run_intervals)
+from ..logs import read_log, write_log
+from ..simulate import (CHUNK_SECONDS, _plot, _replay_schedule, _uniform_schedule, _write_json,
+                        log_columns, log_metadata, run_intervals)
 from ..terrain import parse_terrain_spec
 from .model import WHEELS
 from .params import parse_assignments, preset, to_dict
@@ -139,27 +139,8 @@ def run_four_wheel(args) -> int:
     columns, noise_std = log_columns(t, rows, INPUTS, OUTPUTS, args.noise, args.seed)
 
     truth = to_dict(params)
-    meta = {
-        "generator": "rover-jax simulate",
-        "rover": "four_wheel",
-        "preset": args.preset,
-        "overrides": overrides,
-        "parameters": truth,
-        "truth": truth,
-        "terrain": terrain_spec,
-        "dt": dt,
-        "substeps": substeps,
-        "rate": rate,
-        "duration": duration,
-        "v0": float(args.v0),
-        "seed": int(args.seed),
-        "noise": float(args.noise),
-        "noise_std": noise_std,
-        "scheme": args.scheme,
-        "inputs": program,
-        "load_transfer": False,
-        "units": {c: _si_unit(c) for c in columns},
-    }
+    meta = log_metadata(args, truth, overrides, terrain_spec, dt, substeps, rate, duration,
+                        noise_std, program, columns, rover="four_wheel", load_transfer=False)
     summary = _summary(columns, truth, duration, wall, args.out)
     if args.out is not None:
         write_log(args.out, columns, meta)
