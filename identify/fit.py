@@ -218,12 +218,17 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     def rj(x):
         return problem.residual_and_jacobian(x[:P], x[P:].reshape(S, N))
 
-    res = None  # trial points are evaluated with their Jacobian (one compiled function)
-    rj_huber = _huber(rj, _HUBER_K)
+    def res(x):
+        return problem.residual(x[:P], x[P:].reshape(S, N))
+
+    # Trial points are evaluated by the residual alone (a primal rollout, 1/14 of the cost
+    # of the Jacobian): about a third of them are rejected on the example log.
+    rj_huber, res_huber = _huber(rj, res, _HUBER_K)
 
     def solve(x_init, free, rows, iters, robust=False):
         if method == "lm":
-            return levenberg_marquardt(rj_huber if robust else rj, res, x_init, free, rows,
+            return levenberg_marquardt(rj_huber if robust else rj, res_huber if robust else res,
+                                       x_init, free, rows,
                                        max_iter=iters, progress=progress)
         if method == "lbfgs":
             loss = problem.loss_function(rows)
@@ -306,19 +311,24 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
                      method=method, restarted=restarted)
 
 
-def _huber(rj, k):
-    """(r, J) -> (phi(r), phi'(r) J) with phi(r) = r for |r| <= k and
-    sign(r) sqrt(k (2|r| - k)) beyond (C^1 at k): least squares on phi(r) minimises the Huber
-    loss of r, and Gauss-Newton on it is iteratively reweighted least squares."""
+def _huber(rj, res, k):
+    """Wraps (x -> (r, J), x -> r) into (x -> (phi(r), phi'(r) J), x -> phi(r)) with
+    phi(r) = r for |r| <= k and sign(r) sqrt(k (2|r| - k)) beyond (C^1 at k): least squares
+    on phi(r) minimises the Huber loss of r, and Gauss-Newton on it is iteratively reweighted
+    least squares."""
 
-    def f(x):
-        r, J = rj(x)
+    def phi(r):
         a = np.abs(r)
         big = a > k
         s = np.sqrt(k * (2.0 * np.maximum(a, k) - k))
-        return np.where(big, np.sign(r) * s, r), J * np.where(big, k / s, 1.0)[:, None]
+        return np.where(big, np.sign(r) * s, r), np.where(big, k / s, 1.0)
 
-    return f
+    def f(x):
+        r, J = rj(x)
+        p, d = phi(r)
+        return p, J * d[:, None]
+
+    return f, lambda x: phi(res(x))[0]
 
 
 def _rms(pred, y, mask, channels):

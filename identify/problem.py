@@ -114,7 +114,7 @@ class Problem:
         self._u_sample = jnp.asarray(segments.u_sample)
         self._static = dict(names=self.names, channels=tuple(segments.channels),
                             substeps=self.substeps, scheme=self.scheme, rover=self.rover)
-        self._compiled_jvps = False
+        self._last_jvps = None
 
     def _args(self, theta, states):
         return (jnp.asarray(theta), jnp.asarray(states), jnp.asarray(self.ref_values),
@@ -124,7 +124,14 @@ class Problem:
         return _outputs_jit(*self._args(theta, states), **self._static)
 
     def _jvps(self, theta, states):
-        return _tangents_jit(*self._args(theta, states), **self._static)
+        # The last point's outputs and tangents are kept: a solve starts where the previous
+        # one stopped (a continuation stage, a restart check, the validation refit), and
+        # only the assembly depends on the weights that change between them.
+        key = (np.asarray(theta, dtype=float).tobytes(), np.asarray(states, dtype=float).tobytes())
+        if self._last_jvps is None or self._last_jvps[0] != key:
+            out = _tangents_jit(*self._args(theta, states), **self._static)
+            self._last_jvps = (key, jax.tree_util.tree_map(np.asarray, out))
+        return self._last_jvps[1]
 
     def _segment_outputs(self, theta, states):
         return _segment_outputs(*self._args(theta, states), **self._static)
@@ -144,8 +151,10 @@ class Problem:
         return self.seg.mask / self.sigma[None, None, :]
 
     def residual(self, theta, states) -> np.ndarray:
-        pred, end = self._outputs(jnp.asarray(theta), jnp.asarray(states))
-        return self._assemble_residual(np.asarray(pred), np.asarray(end), np.asarray(states))
+        """The residual alone: one primal rollout of every segment (about 1/14 of the cost of
+        the Jacobian with its 16 tangents), for trial points that may be rejected."""
+        pred, end = self.predictions(theta, states)
+        return self._assemble_residual(pred, end, np.asarray(states))
 
     def _assemble_residual(self, pred, end, states):
         data = ((pred - self.seg.y) * self._weights()).ravel()
@@ -157,7 +166,6 @@ class Problem:
         """Residual vector r and dense Jacobian dr/d(theta, states) (states flattened S x N)."""
         states = np.asarray(states)
         (pred, end), (dpred, dend) = self._jvps(jnp.asarray(theta), jnp.asarray(states))
-        self._compiled_jvps = True
         pred, end, dpred, dend = map(np.asarray, (pred, end, dpred, dend))
         r = self._assemble_residual(pred, end, states)
         P, S, N = self.P, self.S, self.N
@@ -197,12 +205,14 @@ class Problem:
         return lambda x: 0.5 * jnp.sum(self.residual_jax(x)[rows] ** 2)
 
     def predictions(self, theta, states):
-        """Model outputs (S, L + 1, C) and segment end states; reuses the compiled Jacobian
-        function when it exists, so a fit compiles one function."""
-        if self._compiled_jvps:
-            (pred, end), _ = self._jvps(jnp.asarray(theta), jnp.asarray(states))
-        else:
-            pred, end = self._outputs(jnp.asarray(theta), jnp.asarray(states))
+        """Model outputs (S, L + 1, C) and segment end states: from the kept Jacobian
+        evaluation when it is at this point, else one primal rollout."""
+        if self._last_jvps is not None:
+            key = (np.asarray(theta, dtype=float).tobytes(),
+                   np.asarray(states, dtype=float).tobytes())
+            if self._last_jvps[0] == key:
+                return self._last_jvps[1][0]
+        pred, end = self._outputs(jnp.asarray(theta), jnp.asarray(states))
         return np.asarray(pred), np.asarray(end)
 
     def data_rows(self) -> int:

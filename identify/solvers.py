@@ -52,6 +52,7 @@ def levenberg_marquardt(residual_and_jacobian: Callable, residual: Callable | No
     lam, nu = 1e-3, 2.0
     history = [(0, cost, time.perf_counter() - start)]
     converged, message, it = False, "maximum iterations reached", 0
+    stalled = False
     for it in range(1, max_iter + 1):
         A = J.T @ J
         g = J.T @ r
@@ -76,10 +77,19 @@ def levenberg_marquardt(residual_and_jacobian: Callable, residual: Callable | No
             cost_new = 0.5 * float(r_new @ r_new) if np.all(np.isfinite(r_new)) else np.inf
             predicted = -(g @ step) - 0.5 * step @ A @ step
             rho = (cost - cost_new) / predicted if predicted > 0 else -1.0
+            if predicted <= ftol * cost and (rho <= 0 or cost - cost_new <= ftol * cost):
+                # The Gauss-Newton model promises a relative decrease below ftol and the
+                # function gives no more (MINPACK's ftol test, on every trial): more damping
+                # only shrinks the promise. Without this test a converged solve spends a
+                # dozen more evaluations raising the damping until no step is left.
+                stalled = True
+                break
             if rho > 0:
                 lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
                 nu = 2.0
                 break
+            if _DEBUG:
+                print(f"    lm: rejected rho={rho:.3g} lambda={lam:.3g}")
             lam *= nu
             nu *= 2.0
             if lam > 1e16:
@@ -87,6 +97,16 @@ def levenberg_marquardt(residual_and_jacobian: Callable, residual: Callable | No
                 break
         if lam > 1e16:
             converged = True  # at a (numerically) stationary point
+            break
+        if stalled:
+            converged, message = True, "predicted and actual relative decrease below ftol"
+            if cost_new < cost:
+                x, cost = x_new, cost_new
+                if residual is None:
+                    r, J = r_new, J_full[sel][:, free]
+                else:
+                    r, J = residual_and_jacobian(x)
+                    r, J = r[sel], J[sel][:, free]
             break
         x_prev_cost = cost
         x = x_new
