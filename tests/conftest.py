@@ -19,9 +19,11 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
 _KERNELS = os.path.join(os.path.abspath(os.path.join(os.path.dirname(__file__), "..",
                                                      ".pytest_cache")), "jupyter")
 os.makedirs(os.path.join(_KERNELS, "kernels", "python3"), exist_ok=True)
-with open(os.path.join(_KERNELS, "kernels", "python3", "kernel.json"), "w",
-          encoding="utf-8") as _fh:
+# Written to a private file and renamed into place: pytest-xdist workers run this at once.
+_SPEC = os.path.join(_KERNELS, "kernels", "python3", "kernel.json")
+with open(f"{_SPEC}.{os.getpid()}", "w", encoding="utf-8") as _fh:
     json.dump({"argv": [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],
                "display_name": "Python 3 (rover-jax tests)", "language": "python"}, _fh)
+os.replace(f"{_SPEC}.{os.getpid()}", _SPEC)
 os.environ["JUPYTER_PATH"] = os.pathsep.join(
     [_KERNELS] + [p for p in os.environ.get("JUPYTER_PATH", "").split(os.pathsep) if p])

@@ -22,6 +22,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from rover_jax import controller as C
 from rover_jax.params import Params
 
+from . import rovers
 from .objective import ObjectiveConfig, rollout_metrics
 from .scenarios import Scenario
 
@@ -39,9 +40,8 @@ def enable_compilation_cache(path: str | None = None) -> str:
 
 
 def controller_config(dtype=DTYPE) -> C.ControllerConfig:
-    return C.ControllerConfig(T_max=jnp.asarray(C.DEFAULT_T_MAX, dtype),
-                              friction_use=jnp.asarray(0.9, dtype),
-                              split_damping=jnp.asarray(1.0, dtype))
+    """The planar controller's limits used by tune (see tune/rovers.py)."""
+    return rovers._planar_config(dtype)
 
 
 def cast(tree, dtype=None):
@@ -64,15 +64,14 @@ def take(tree, idx):
     return jax.tree_util.tree_map(lambda a: a[idx], tree)
 
 
-def one_rollout(scenario: Scenario, cfg: ObjectiveConfig, gains: C.Gains, params: Params,
+def one_rollout(scenario: Scenario, cfg: ObjectiveConfig | None, gains: C.Gains, params,
                 terrain, keep_x: bool = False) -> dict:
-    """Metrics of one closed-loop rollout (and its task records x, x_d if keep_x). The desired
-    motion starts at the rover's own rest task, so a parameter sample starts without error."""
-    config = controller_config(params.m0.dtype)
-    traj = scenario.trajectory(params, params.m0.dtype)
-    res = C.closed_loop_rollout(params, gains, terrain, traj, scenario.duration, scenario.dt,
-                                config=config, record_every=scenario.record_every)
-    out = rollout_metrics(res, config.T_max, scenario.duration, cfg)
+    """Metrics of one closed-loop rollout of the scenario's rover (and its task records x,
+    x_d if keep_x); cfg None: the rover's default objective. The desired motion starts at
+    the rover's own rest task, so a parameter sample starts without error."""
+    rover = rovers.get(scenario.rover)
+    res, T_max = rover.closed_loop(scenario, gains, params, terrain)
+    out = rollout_metrics(res, T_max, scenario.duration, cfg or rover.objective, rover.term_task)
     if keep_x:
         out["x"], out["x_d"] = res.records["x"], res.records["x_d"]
     return out
@@ -103,7 +102,7 @@ def _pad(tree, n_to: int):
     return take(tree, idx)
 
 
-def evaluate(scenario: Scenario, gains, params, terrain, *, cfg: ObjectiveConfig = ObjectiveConfig(),
+def evaluate(scenario: Scenario, gains, params, terrain, *, cfg: ObjectiveConfig | None = None,
              keep_x: bool = True, sharded: bool | None = None) -> dict:
     """Per-rollout metrics (NumPy, leading batch axis) of a batch. gains and params may be
     unbatched (broadcast to the terrain batch). sharded: split over the local devices
@@ -111,9 +110,9 @@ def evaluate(scenario: Scenario, gains, params, terrain, *, cfg: ObjectiveConfig
     (on by default, so tune, sweep and montecarlo share one compiled function)."""
     n = batch_size(terrain)
     leaves = lambda t: jax.tree_util.tree_leaves(t)[0]
-    if jnp.ndim(leaves(gains)) == jnp.ndim(C.paper_gains().M_des) and jnp.ndim(gains.K_F) == 1:
+    if jnp.ndim(gains.M_des) == 2 and jnp.ndim(gains.K_F) == 1:
         gains = broadcast(gains, n)
-    if jnp.ndim(params.m0) == 0:
+    if jnp.ndim(leaves(params)) == 0:
         params = broadcast(params, n)
     args = (cast(gains), cast(params), cast(terrain))
     devices = jax.local_devices()

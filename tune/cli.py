@@ -15,7 +15,12 @@ from rover_jax.cli import UsageError
 
 
 def _common(p: argparse.ArgumentParser, gains: bool = True) -> None:
-    p.add_argument("--scenario", default="short", help="scenario preset: short (2 s) or paper (10 s)")
+    p.add_argument("--rover", choices=("planar", "four-wheel"), default="planar",
+                   help="planar (MODEL.md 1-8, default) or four-wheel (MODEL.md 9: task X, Y, yaw; "
+                        "four force loops; flat ground of varying friction)")
+    p.add_argument("--scenario", default="short",
+                   help="scenario preset: short (2 s) or paper (10 s; four-wheel: 8 s, the "
+                        "Figs 14-15 crab move); four-wheel also turn (12 s quarter turn)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="override the duration")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override nominal rover parameters (MODEL.md symbols)")
@@ -76,19 +81,23 @@ def run(args) -> int:
 
 
 def _setup(args):
-    from rover_jax.params import paper_params, parse_assignments
+    from rover_jax.params import ParameterError
 
-    from . import batch, scenarios
+    from . import batch, rovers, scenarios
 
     if not args.no_cache:
         batch.enable_compilation_cache()
+    rover = rovers.get(args.rover)
     try:
-        scenario = scenarios.get_scenario(args.scenario, duration=args.duration)
+        scenario = scenarios.get_scenario(args.scenario, rover.name, duration=args.duration)
     except KeyError as err:
         raise UsageError(str(err.args[0])) from None
     if scenario.duration <= 0 or scenario.steps % scenario.record_every:
         raise UsageError(f"--duration must be a positive multiple of {scenario.record_every * scenario.dt} s")
-    params = paper_params(dtype=batch.DTYPE, **parse_assignments(args.set))
+    try:
+        params = rover.nominal(rover.params.parse_assignments(args.set), batch.DTYPE)
+    except ParameterError as err:
+        raise UsageError(str(err)) from None
     say = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     return scenario, params, say
 
@@ -109,7 +118,7 @@ def _positive(name, v):
 
 
 def run_tune(args) -> int:
-    from . import gains_io, report, scenarios, transforms
+    from . import gains_io, report, rovers, scenarios, transforms
     from .tuning import tune_gains
 
     scenario, params, say = _setup(args)
@@ -118,24 +127,27 @@ def run_tune(args) -> int:
     _positive("--lr", args.lr)
     if not 0 < args.level < 1:
         raise UsageError("--level must be in (0, 1)")
-    gains0 = gains_io.load_gains(args.init)
+    gains0 = gains_io.load_gains(args.init, rover=args.rover)
     # training and validation come from different seed streams: held out by construction
     train = scenarios.terrain_batch(scenario.terrain, 2 * args.seed, args.train)
     val = scenarios.terrain_batch(scenario.terrain, 2 * args.seed + 1, args.val)
-    say(f"tune: {args.train} training / {args.val} validation terrains, {scenario.duration} s at "
+    say(f"tune ({args.rover}): {args.train} training / {args.val} validation terrains, {scenario.duration} s at "
         f"dt {scenario.dt}, {'full' if args.full else 'diagonal'} gains, risk {args.risk}")
     t0 = time.perf_counter()
     res = tune_gains(scenario, params, gains0, train, val, steps=args.steps, learning_rate=args.lr,
                      mode="full" if args.full else "diagonal", risk=args.risk, level=args.level,
                      progress=say)
     wall = time.perf_counter() - t0
+    terms = rovers.get(args.rover).terms
     table, numbers = report.before_after_table(res.before, res.after, args.level,
-                                               names=("initial" if args.init else "paper", "tuned"))
+                                               names=("initial" if args.init else "paper", "tuned"),
+                                               terms=terms)
     print(table)
     b, a = numbers[list(numbers)[0]]["objective"]["mean"], numbers["tuned"]["objective"]["mean"]
     print(f"validation mean objective {b:.4g} -> {a:.4g} ({100 * (1 - a / b):.1f}% lower), "
           f"best step {res.best_step}, {wall:.1f} s")
-    meta = {"scenario": scenario.name, "duration": scenario.duration, "steps": args.steps,
+    meta = {"rover": args.rover, "scenario": scenario.name, "duration": scenario.duration,
+            "steps": args.steps,
             "lr": args.lr, "risk": args.risk, "mode": "full" if args.full else "diagonal",
             "train": args.train, "val": args.val, "seed": args.seed,
             "validation_mean_before": b, "validation_mean_after": a,
@@ -162,8 +174,9 @@ def run_sweep(args) -> int:
 
     scenario, params, say = _setup(args)
     _positive("--terrains", args.terrains)
-    axes = [parse_axis(args.x, args.linear)] + ([parse_axis(args.y, args.linear)] if args.y else [])
-    gains = gains_io.load_gains(args.gains)
+    axes = [parse_axis(args.x, args.linear, args.rover)] + (
+        [parse_axis(args.y, args.linear, args.rover)] if args.y else [])
+    gains = gains_io.load_gains(args.gains, rover=args.rover)
     terrain = scenarios.terrain_batch(scenario.terrain, args.seed, args.terrains)
     n = int(np.prod([len(a.values) for a in axes])) * args.terrains
     say(f"sweep: {n} rollouts of {scenario.duration} s in one batch")
@@ -197,13 +210,13 @@ def run_sweep(args) -> int:
 
 
 def run_montecarlo(args) -> int:
-    from . import gains_io, montecarlo as MC, report
+    from . import gains_io, montecarlo as MC, report, rovers
 
     scenario, params, say = _setup(args)
     _positive("--n", args.n)
     _positive("--chunk", args.chunk)
-    vary = MC.parse_vary(args.vary)
-    gains = gains_io.load_gains(args.gains)
+    vary = MC.parse_vary(args.vary, args.rover)
+    gains = gains_io.load_gains(args.gains, rover=args.rover)
     timing = MC.run_chunks(scenario, gains, params, vary, n=args.n, seed=args.seed,
                            out_dir=args.out, chunk=args.chunk, max_chunks=args.max_chunks,
                            progress=say)
@@ -225,7 +238,9 @@ def run_montecarlo(args) -> int:
             print(f"  rms error {name}: p50 {e['p50']:.3g}  p95 {e['p95']:.3g}")
     if res["bands"]:
         report.bands_figure(os.path.join(args.out, "bands.png"), res["t"], res["bands"], MC.QUANTILES)
-    report.histograms(os.path.join(args.out, "metrics.png"), MC.load(args.out))
+    terms = rovers.get(args.rover).terms
+    report.histograms(os.path.join(args.out, "metrics.png"), MC.load(args.out),
+                      ("objective", terms[0], terms[1 if args.rover == "four-wheel" else 2], "effort"))
     _write_json(args.json, {"summary": s, "timing": timing, "quantiles": list(MC.QUANTILES),
                             "t": res["t"], "bands": res["bands"]})
     return 0

@@ -6,6 +6,8 @@ JSON, one object:
      "meta": {...free-form: how they were made...}}
 Units: task units of (X [m], theta [rad], z_ee [m]) for M_des, K_d, K_p; K_F [m] (N m of
 wheel torque per N of traction error). A file may give a diagonal as a list of 3 numbers.
+The four-wheel rover's file has the same keys: task (X [m], Y [m], yaw [rad]), K_F of its
+four wheels (fl, fr, rl, rr), and meta.rover = "four-wheel".
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rover_jax.cli import UsageError
-from rover_jax.controller import Gains, paper_gains
+from rover_jax.controller import Gains
 
 FORMAT = "rover_jax.gains/1"
 
@@ -38,12 +40,13 @@ def save_gains(path: str, gains: Gains, meta: dict | None = None) -> None:
     os.replace(tmp, path)
 
 
-def gains_from_dict(d: dict, dtype=None, where: str = "gains") -> Gains:
+def gains_from_dict(d: dict, dtype=None, where: str = "gains", wheels: int = 2) -> Gains:
+    """wheels: the length of K_F (2 planar, 4 four-wheel)."""
     dtype = dtype or jnp.result_type(float)
     if d.get("format", FORMAT) != FORMAT:
         raise UsageError(f"{where}: format {d.get('format')!r} is not {FORMAT}")
     out = {}
-    for name, shape in (("M_des", (3, 3)), ("K_d", (3, 3)), ("K_p", (3, 3)), ("K_F", (2,))):
+    for name, shape in (("M_des", (3, 3)), ("K_d", (3, 3)), ("K_p", (3, 3)), ("K_F", (wheels,))):
         if name not in d:
             raise UsageError(f"{where}: missing {name}")
         try:
@@ -58,10 +61,14 @@ def gains_from_dict(d: dict, dtype=None, where: str = "gains") -> Gains:
     return Gains(**out)
 
 
-def load_gains(path: str | None, dtype=None) -> Gains:
-    """Gains from a gains file; the paper's gains when path is None or "paper"."""
+def load_gains(path: str | None, dtype=None, rover=None) -> Gains:
+    """Gains from a gains file; the paper's gains when path is None or "paper". rover: whose
+    gains (tune/rovers.py; default planar): the length of K_F and the paper gains."""
+    from . import rovers
+
+    rover = rovers.get(rover)
     if path is None or path == "paper":
-        return paper_gains(dtype)
+        return rover.paper_gains(dtype)
     if not os.path.isfile(path):
         raise UsageError(f"gains file {path!r}: no such file")
     try:
@@ -71,4 +78,4 @@ def load_gains(path: str | None, dtype=None) -> Gains:
         raise UsageError(f"gains file {path!r}: not JSON ({err.msg}, line {err.lineno})") from None
     if not isinstance(d, dict):
         raise UsageError(f"gains file {path!r}: expected a JSON object")
-    return gains_from_dict(d, dtype, where=f"gains file {path!r}")
+    return gains_from_dict(d, dtype, where=f"gains file {path!r}", wheels=len(rover.wheels))

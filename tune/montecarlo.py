@@ -7,7 +7,7 @@ in. Every chunk is evaluated at the full chunk size (the last one is padded), so
 chunk runs the same compiled function and sample i always sits in the same lane: a rerun,
 a resumed run and an uninterrupted run give the same bits.
 
---vary syntax (comma-separated, names are Params fields, MODEL.md symbols):
+--vary syntax (comma-separated, names are the rover's parameters, MODEL.md symbols):
     NAME=LO:HI      absolute: uniform in [LO, HI]                 e.g. mu=0.6:0.9
     NAME=xLO:HI     relative: nominal times a uniform factor      e.g. K_F=x0.8:1.2
 Derived values (J_wF = m_w R_F^2 / 2, ...) are not recomputed when their inputs vary; vary
@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rover_jax.cli import UsageError
-from rover_jax.params import PARAM_NAMES, Params, to_dict
+from . import rovers
 
 from .batch import DTYPE, evaluate
 from .gains_io import gains_to_dict
@@ -37,11 +37,12 @@ from .objective import ObjectiveConfig, summarize
 from .scenarios import PARAM_STREAM, Scenario, terrain_batch
 
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
-TASK = ("X", "theta", "z_ee")
 
 
-def parse_vary(text: str | None) -> dict:
-    """{name: (mode, lo, hi)} with mode 'abs' or 'rel'; raises UsageError."""
+def parse_vary(text: str | None, rover: "str | rovers.TuneRover | None" = None) -> dict:
+    """{name: (mode, lo, hi)} with mode 'abs' or 'rel' (names: the rover's parameters,
+    default planar); raises UsageError."""
+    PARAM_NAMES = rovers.get(rover).params.PARAM_NAMES
     out = {}
     for part in (text or "").split(","):
         part = part.strip()
@@ -66,9 +67,11 @@ def parse_vary(text: str | None) -> dict:
     return out
 
 
-def sample_params(nominal: Params, vary: dict, seed: int, indices) -> Params:
-    """A batched Params (len(indices),) of the samples `indices` of stream `seed`."""
-    base = to_dict(nominal)
+def sample_params(nominal, vary: dict, seed: int, indices, rover=None):
+    """A batched parameter set (len(indices),) of the samples `indices` of stream `seed`
+    (the rover's parameter pytree: Params, or FourWheelParams for rover "four-wheel")."""
+    pm = rovers.get(rover).params
+    base = pm.to_dict(nominal)
     cols = {k: np.full(len(indices), v) for k, v in base.items()}
     for j, i in enumerate(indices):
         rng = np.random.default_rng([int(seed), int(i), PARAM_STREAM])
@@ -79,7 +82,7 @@ def sample_params(nominal: Params, vary: dict, seed: int, indices) -> Params:
     bad = [k for k in vary if np.any(cols[k] <= 0) and k != "psi0"]
     if bad:
         raise UsageError(f"--vary gives non-positive values of {', '.join(bad)}")
-    return Params(**{k: jnp.asarray(cols[k], DTYPE) for k in PARAM_NAMES})
+    return type(nominal)(**{k: jnp.asarray(cols[k], DTYPE) for k in pm.PARAM_NAMES})
 
 
 def _settings(scenario, gains, nominal, vary, n, seed, chunk, cfg) -> dict:
@@ -87,7 +90,8 @@ def _settings(scenario, gains, nominal, vary, n, seed, chunk, cfg) -> dict:
             "vary": {k: list(v) for k, v in sorted(vary.items())},
             "scenario": json.loads(json.dumps(dataclasses.asdict(scenario))),
             "gains": {k: v for k, v in gains_to_dict(gains).items() if k != "meta"},
-            "params": to_dict(nominal), "objective": list(cfg)}
+            "params": rovers.get(scenario.rover).params.to_dict(nominal),
+            "objective": list(cfg or rovers.get(scenario.rover).objective)}
 
 
 def _fingerprint(settings: dict) -> str:
@@ -100,8 +104,8 @@ def _save_npz(path: str, **arrays) -> None:
     os.replace(tmp, path)  # a killed run leaves no half-written chunk behind
 
 
-def run_chunks(scenario: Scenario, gains, nominal: Params, vary: dict, *, n: int, seed: int,
-               out_dir: str, chunk: int = 256, cfg: ObjectiveConfig = ObjectiveConfig(),
+def run_chunks(scenario: Scenario, gains, nominal, vary: dict, *, n: int, seed: int,
+               out_dir: str, chunk: int = 256, cfg: ObjectiveConfig | None = None,
                max_chunks: int | None = None, progress: Callable[[str], None] | None = None) -> dict:
     """Compute the missing chunks (at most max_chunks of them). Returns timing of this call:
     {computed, skipped, wall_s, rover_steps_per_s}."""
@@ -133,7 +137,7 @@ def run_chunks(scenario: Scenario, gains, nominal: Params, vary: dict, *, n: int
             break
         idx = np.arange(c * chunk, min(n, (c + 1) * chunk))
         lanes = np.arange(c * chunk, (c + 1) * chunk)  # padded: same shape for every chunk
-        params = sample_params(nominal, vary, seed, lanes)
+        params = sample_params(nominal, vary, seed, lanes, scenario.rover)
         terrain = terrain_batch(scenario.terrain, seed, lanes)
         tc = time.perf_counter()
         m = evaluate(scenario, gains, params, terrain, cfg=cfg, keep_x=True)
@@ -161,7 +165,9 @@ def load(out_dir: str) -> dict:
 
 def analyse(data: dict, scenario: Scenario, level: float = 0.9) -> dict:
     """Summary: aggregates of every metric, failure counts, quantile bands of the task error."""
-    summary = summarize(data, level)
+    rover = rovers.get(scenario.rover)
+    TASK = rover.task
+    summary = summarize(data, level, rover.terms)
     ok = ~data["failed"]
     err = data["x_d"] - data["x"]  # (n, K, 3)
     t = (np.arange(err.shape[1]) + 1) * scenario.record_every * scenario.dt

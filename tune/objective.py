@@ -45,9 +45,12 @@ class ObjectiveConfig(NamedTuple):
     failure_penalty: float = 1e4
 
 
-def rollout_metrics(result, T_max, duration: float, cfg: ObjectiveConfig = ObjectiveConfig()):
-    """Scalars of one ClosedLoopResult (records on): objective J, its terms, e_rms (3,),
-    max |e| (3,), min normal load, saturated periods, lifted (bool), failed (bool)."""
+def rollout_metrics(result, T_max, duration: float, cfg: ObjectiveConfig = ObjectiveConfig(),
+                    task: tuple[str, str, str] = ("X", "theta", "z")):
+    """Scalars of one ClosedLoopResult (records on): objective J, its terms (the error
+    terms named e_<task coordinate>), e_rms (3,), max |e| (3,), min normal load, saturated
+    periods, lifted (bool), failed (bool). Works for either rover's result (tune/rovers.py);
+    a rover without an arm records no tau_arm."""
     st, rec = result.stats, result.records
     dtype = st.sq_error.dtype
     scales = jnp.asarray(cfg.scales, dtype)
@@ -55,13 +58,14 @@ def rollout_metrics(result, T_max, duration: float, cfg: ObjectiveConfig = Objec
     e = rec["x_d"] - rec["x"]
     max_err = jnp.max(jnp.abs(e), axis=0)
     T = rec["torque"] / jnp.asarray(T_max, dtype)
-    effort = jnp.mean(jnp.sum(T * T, axis=-1) + (rec["tau_arm"] / cfg.tau_scale) ** 2)
+    arm = (rec["tau_arm"] / cfg.tau_scale) ** 2 if "tau_arm" in rec else 0.0
+    effort = jnp.mean(jnp.sum(T * T, axis=-1) + arm)
     sat = jnp.sum(st.friction_saturations) + jnp.sum(st.torque_saturations)
     min_load = jnp.min(rec["normal_load"])
     unload = jax.nn.relu(1.0 - min_load / cfg.F_lift)
     track = ms / (scales * scales)
-    terms = {"e_X": track[0], "e_theta": track[1], "e_z": track[2], "effort": effort,
-             "saturation": sat / st.periods, "liftoff": unload * unload}
+    terms = {f"e_{task[0]}": track[0], f"e_{task[1]}": track[1], f"e_{task[2]}": track[2],
+             "effort": effort, "saturation": sat / st.periods, "liftoff": unload * unload}
     J = (jnp.sum(jnp.asarray(cfg.weights, dtype) * track) + cfg.w_effort * effort
          + cfg.w_saturation * terms["saturation"] + cfg.w_liftoff * terms["liftoff"])
     finite = (jnp.isfinite(J) & jnp.all(jnp.isfinite(max_err))
@@ -108,11 +112,11 @@ def aggregate(values, failed=None, level: float = 0.9) -> dict:
     return out
 
 
-def summarize(metrics: dict, level: float = 0.9) -> dict:
+def summarize(metrics: dict, level: float = 0.9, terms: tuple[str, ...] = TERMS) -> dict:
     """Aggregates of the objective and of every term, plus failure and lift-off counts."""
     failed = np.asarray(metrics["failed"])
     out = {"objective": aggregate(metrics["objective"], failed, level)}
-    for k in TERMS:
+    for k in terms:
         vals = np.where(failed, np.nan, np.asarray(metrics[k]))
         out[k] = aggregate(vals, None, level)
     out["failures"] = int(failed.sum())

@@ -10,11 +10,11 @@ STATS = ("mean", "p50", "p95", "cvar")
 
 
 def before_after_table(before: dict, after: dict, level: float = 0.9,
-                       names=("paper", "tuned")) -> tuple[str, dict]:
+                       names=("paper", "tuned"), terms=TERMS) -> tuple[str, dict]:
     """A text table (and the same numbers as a dict) of the validation aggregates."""
-    sb, sa = summarize(before, level), summarize(after, level)
+    sb, sa = summarize(before, level, terms), summarize(after, level, terms)
     rows = [f"{'quantity':<12}{'gains':<8}" + "".join(f"{s:>12}" for s in STATS) + f"{'failures':>10}"]
-    for key in ("objective",) + TERMS:
+    for key in ("objective",) + tuple(terms):
         for name, s in zip(names, (sb, sa)):
             a = s[key]
             fails = str(s["failures"]) if key == "objective" else ""

@@ -95,6 +95,7 @@ class Scenario:
     (lift-off, effort and the Monte Carlo bands are read from them)."""
 
     name: str = "short"
+    rover: str = "planar"  # tune/rovers.py
     duration: float = 2.0
     dt: float = 1e-3
     move_X: float = 0.3
@@ -122,6 +123,62 @@ class Scenario:
                                              jnp.asarray(self.move_time, dtype), dtype))
 
 
+@dataclasses.dataclass(frozen=True)
+class FourWheelScenario:
+    """The four-wheel rover (MODEL.md 9) from rest at the origin: quintic moves of X by
+    move_X and Y by move_Y [m] over [t0, t0 + move_time] with yaw held at 0 (path "crab", the
+    paper's Figs 14-15 manoeuvre scaled), or along `rover_jax.four_wheel_control.quarter_turn`
+    (path "turn": straight, 90-degree left turn of minimum radius turn_radius, straight; yaw
+    follows the path). The ground is flat (the model moves in the plane); the terrain
+    distribution varies its friction scale. substeps: integrator steps per 1 ms control
+    period. 8 (0.125 ms), not the closed loop's default 2: on these scenarios' ground
+    (friction scale 0.6-1) the spin/body solve of the IMEX step does not converge near
+    standstill under the force loops at 2 or 4 substeps, and the loop torques chatter to
+    1e5 N m (measured on the short crab move: peaks 9e4-1.1e5 N m at 2 and 4 substeps on
+    three friction samples, 30.5 / 91.5 N m front / rear at 8), which would make the effort
+    term score the integrator, not the gains."""
+
+    name: str = "short"
+    rover: str = "four-wheel"
+    path: str = "crab"
+    duration: float = 2.0
+    dt: float = 1e-3
+    substeps: int = 8
+    move_X: float = 0.6
+    move_Y: float = 0.4
+    turn_radius: float = 2.0
+    t0: float = 0.2
+    move_time: float = 1.5
+    record_every: int = 20
+    terrain: TerrainDistribution = TerrainDistribution(iso=0.0, bump=0.0, step=0.0, flat=1.0,
+                                                       mu_scale=(0.6, 1.0))
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.duration / self.dt))
+
+    def trajectory(self, params, dtype=jnp.float32) -> TR.Trajectory:
+        from rover_jax import four_wheel_control as FC
+
+        if self.path == "crab":
+            return FC.crab_manoeuvre(self.move_X, self.move_Y, self.t0, self.move_time, dtype)
+        if self.path == "turn":
+            return FC.quarter_turn(self.turn_radius, 1.5, self.t0, self.move_time,
+                                   t_end=self.duration + 1.0, dtype=dtype)
+        raise ValueError(f"unknown four-wheel path '{self.path}' (known: crab, turn)")
+
+
+FOUR_WHEEL_SCENARIOS = {
+    # the tests' size: 2 s, a 0.6 m x 0.4 m crab move
+    "short": FourWheelScenario(),
+    # the paper's Figs 14-15 manoeuvre: X by 3 m and Y by 2 m over 6 s, 8 s in all
+    "paper": FourWheelScenario(name="paper", duration=8.0, move_X=3.0, move_Y=2.0, t0=0.5,
+                               move_time=6.0, record_every=50),
+    # a curved path that needs steering: the quarter turn of `rover-jax reproduce`
+    "turn": FourWheelScenario(name="turn", path="turn", duration=12.0, t0=0.5,
+                              move_time=10.0, record_every=50),
+}
+
 SCENARIOS = {
     # the tests' and notebooks' size: 2 s, a 0.3 m move and a 5 cm arm rise
     "short": Scenario(),
@@ -131,8 +188,9 @@ SCENARIOS = {
 }
 
 
-def get_scenario(name: str, **overrides) -> Scenario:
-    if name not in SCENARIOS:
-        raise KeyError(f"unknown scenario '{name}' (known: {', '.join(SCENARIOS)})")
+def get_scenario(name: str, rover: str = "planar", **overrides):
+    table = FOUR_WHEEL_SCENARIOS if rover in ("four-wheel", "four_wheel") else SCENARIOS
+    if name not in table:
+        raise KeyError(f"unknown {rover} scenario '{name}' (known: {', '.join(table)})")
     changes = {k: v for k, v in overrides.items() if v is not None}
-    return dataclasses.replace(SCENARIOS[name], **changes)
+    return dataclasses.replace(table[name], **changes)

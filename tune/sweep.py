@@ -18,10 +18,13 @@ import numpy as np
 from rover_jax.cli import UsageError
 from rover_jax.controller import Gains
 
+from . import rovers
 from .batch import DTYPE, broadcast, cast, evaluate
 from .objective import ObjectiveConfig
 
 _COORDS = {"X": 0, "theta": 1, "z_ee": 2, "z": 2, "front": 0, "rear": 1, "both": -1}
+# The four-wheel rover's task (X, Y, yaw) and wheels (fl, fr, rl, rr); "all": every wheel.
+_COORDS_4 = {"X": 0, "Y": 1, "yaw": 2, "fl": 0, "fr": 1, "rl": 2, "rr": 3, "all": -1, "both": -1}
 
 
 class Axis(NamedTuple):
@@ -34,7 +37,9 @@ class Axis(NamedTuple):
         return f"{self.name}[{'both' if self.coord < 0 else self.coord}]"
 
 
-def parse_axis(text: str, linear: bool = False) -> Axis:
+def parse_axis(text: str, linear: bool = False, rover=None) -> Axis:
+    four = rovers.get(rover) is rovers.FOUR_WHEEL
+    coords, n_wheels = (_COORDS_4, 4) if four else (_COORDS, 2)
     try:
         head, rng = text.split("=", 1)
         name, _, coord = head.partition(":")
@@ -46,13 +51,13 @@ def parse_axis(text: str, linear: bool = False) -> Axis:
     if name not in ("M_des", "K_d", "K_p", "K_F"):
         raise UsageError(f"sweep axis '{text}': gain must be M_des, K_d, K_p or K_F")
     coord = coord.strip() or ("both" if name == "K_F" else "X")
-    c = _COORDS.get(coord)
+    c = coords.get(coord)
     if c is None:
         try:
             c = int(coord)
         except ValueError:
             raise UsageError(f"sweep axis '{text}': unknown coordinate '{coord}'") from None
-    if c >= (2 if name == "K_F" else 3) or (c < 0 and name != "K_F"):
+    if c >= (n_wheels if name == "K_F" else 3) or (c < 0 and name != "K_F"):
         raise UsageError(f"sweep axis '{text}': coordinate {coord} out of range")
     if num < 1 or lo <= 0 and not linear or hi < lo:
         raise UsageError(f"sweep axis '{text}': need N >= 1 and 0 < LO <= HI (or --linear)")
@@ -84,7 +89,7 @@ def grid_gains(base: Gains, axes: list[Axis]) -> tuple[Gains, list[tuple]]:
 
 
 def run_sweep(scenario, base: Gains, params, terrain, axes: list[Axis],
-              cfg: ObjectiveConfig = ObjectiveConfig()) -> dict:
+              cfg: ObjectiveConfig | None = None) -> dict:
     """Mean objective, failures and mean normalised errors per grid point, shaped like the
     grid (len(axes[0].values), len(axes[1].values)) (or 1-D)."""
     G, points = grid_gains(cast(base), axes)
@@ -100,7 +105,7 @@ def run_sweep(scenario, base: Gains, params, terrain, axes: list[Axis],
     out = {"axes": [{"gain": a.label, "values": a.values.tolist()} for a in axes],
            "mean_objective": J.mean(axis=1).reshape(shape),
            "failures": failed.sum(axis=1).reshape(shape), "terrains": n_t}
-    for k in ("e_X", "e_theta", "e_z", "effort"):
+    for k in rovers.get(scenario.rover).terms[:4]:
         v = np.where(failed, np.nan, per(m[k]))
         with np.errstate(all="ignore"):
             out[k] = np.nanmean(v, axis=1).reshape(shape)

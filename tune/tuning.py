@@ -69,7 +69,7 @@ def risk_value(J, risk: str = "mean", level: float = 0.9) -> float:
 
 def tune_gains(scenario: Scenario, params: Params, gains0: Gains, train_terrain, val_terrain, *,
                steps: int = 10, learning_rate: float = 0.1, mode: str = "diagonal",
-               risk: str = "mean", level: float = 0.9, cfg: ObjectiveConfig = ObjectiveConfig(),
+               risk: str = "mean", level: float = 0.9, cfg: ObjectiveConfig | None = None,
                progress: Callable[[str], None] | None = None) -> TuneResult:
     """Tune from gains0 on the training batch for `steps` adam steps; score both gain sets
     on the validation batch."""

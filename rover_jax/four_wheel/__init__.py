@@ -23,8 +23,11 @@ API (wheel order fl, fr, rl, rr everywhere):
   --torque T_FL,T_FR,T_RL,T_RR with --steer D_F,D_R, --inputs LOG replay) and
   `rover-jax identify --rover four-wheel LOG` (identify/rovers.py).
 
+- `rover-jax montecarlo / sweep / tune --rover four-wheel` (tune/rovers.py); tuning is not yet
+  usable (the loop torques chatter once K_F rises; README).
+
 Not built: the suspension corner per wheel (z, pitch, roll, susp_* of the log schema) and
-non-flat terrain; `tune` and `montecarlo` do not take `--rover` yet.
+non-flat terrain.
 """
 
 from .actuators import ForceLoop4 as ForceLoop4, OpenLoop4 as OpenLoop4

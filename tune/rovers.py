@@ -1,0 +1,112 @@
+"""What tune, sweep and Monte Carlo need to know about each rover: one small description.
+
+The batch evaluation, the objective, tuning, sweeps and Monte Carlo (batch.py, objective.py,
+tuning.py, sweep.py, montecarlo.py, cli.py) are written once against `TuneRover`; a rover
+brings
+
+- `params`: its parameter module (PARAM_NAMES, preset, from_dict, to_dict,
+  parse_assignments), so `--set` and `--vary` take its MODEL.md symbols;
+- `task`: the names of the three controlled task coordinates, `term_task` their names in
+  the objective's error terms e_<name>, and `wheels`: the force loops (the length of K_F);
+- `paper_gains(dtype)`, the default gains, and `objective`, the default ObjectiveConfig
+  (error scales in the units of its task);
+- `scenarios`: the named scenarios (scenarios.py) of that rover;
+- `closed_loop(scenario, gains, params, terrain)` -> (ClosedLoopResult, T_max): one
+  closed-loop rollout whose stats carry sq_error (3,), friction_saturations,
+  torque_saturations, periods and whose records carry x, x_d, torque, normal_load (and
+  tau_arm where there is an arm).
+
+`PLANAR` (MODEL.md 1-8) and `FOUR_WHEEL` (MODEL.md 9: body in the horizontal plane, four
+steered wheels, flat ground whose friction scale varies) are the two.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import jax.numpy as jnp
+
+from rover_jax import controller as C
+from rover_jax import four_wheel_control as FC
+from rover_jax import params as planar_params
+from rover_jax.cli import UsageError
+from rover_jax.four_wheel import params as fw_params
+
+from .objective import ObjectiveConfig
+from .scenarios import FourWheelScenario, Scenario, SCENARIOS, FOUR_WHEEL_SCENARIOS
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TuneRover:
+    """A rover as tune, sweep and montecarlo see it (see the module docstring)."""
+
+    name: str
+    params: object
+    task: tuple[str, str, str]  # task coordinates (Monte Carlo bands, messages)
+    term_task: tuple[str, str, str]  # their short names in the objective's terms e_<name>
+    wheels: tuple[str, ...]
+    paper_gains: Callable
+    objective: ObjectiveConfig
+    scenarios: dict
+    closed_loop: Callable
+
+    def nominal(self, overrides: dict, dtype):
+        return self.params.preset("paper", overrides, dtype=dtype)
+
+    @property
+    def terms(self) -> tuple[str, ...]:
+        return tuple(f"e_{n}" for n in self.term_task) + ("effort", "saturation", "liftoff")
+
+
+def _planar_config(dtype) -> C.ControllerConfig:
+    return C.ControllerConfig(T_max=jnp.asarray(C.DEFAULT_T_MAX, dtype),
+                              friction_use=jnp.asarray(0.9, dtype),
+                              split_damping=jnp.asarray(1.0, dtype))
+
+
+def _planar_closed_loop(scenario: Scenario, gains, params, terrain):
+    config = _planar_config(params.m0.dtype)
+    traj = scenario.trajectory(params, params.m0.dtype)
+    res = C.closed_loop_rollout(params, gains, terrain, traj, scenario.duration, scenario.dt,
+                                config=config, record_every=scenario.record_every)
+    return res, config.T_max
+
+
+def _four_wheel_closed_loop(scenario: FourWheelScenario, gains, params, terrain):
+    dtype = params.m.dtype
+    config = FC.FourWheelConfig(T_max=jnp.asarray(FC.DEFAULT_T_MAX, dtype),
+                                friction_use=jnp.asarray(0.9, dtype),
+                                steer_rate=jnp.asarray(3.0, dtype),
+                                hold_force=jnp.asarray(1.0, dtype))
+    traj = scenario.trajectory(params, dtype)
+    res = FC.closed_loop_rollout(params, gains, terrain, traj, scenario.duration, scenario.dt,
+                                 config=config, substeps=scenario.substeps,
+                                 record_every=scenario.record_every)
+    return res, config.T_max
+
+
+PLANAR = TuneRover(
+    name="planar", params=planar_params, task=("X", "theta", "z_ee"), term_task=("X", "theta", "z"), wheels=("front", "rear"),
+    paper_gains=C.paper_gains, objective=ObjectiveConfig(), scenarios=SCENARIOS,
+    closed_loop=_planar_closed_loop)
+
+FOUR_WHEEL = TuneRover(
+    name="four-wheel", params=fw_params, task=("X", "Y", "yaw"), term_task=("X", "Y", "yaw"),
+    wheels=("fl", "fr", "rl", "rr"), paper_gains=FC.paper_four_wheel_gains,
+    # 1 cm, 1 cm and 0.01 rad of rms error count as one unit of the objective; a rollout
+    # fails beyond 0.5 m or 0.5 rad of error. No arm: the effort is the wheel torques only.
+    objective=ObjectiveConfig(scales=(1e-2, 1e-2, 1e-2), weights=(1.0, 1.0, 1.0)),
+    scenarios=FOUR_WHEEL_SCENARIOS, closed_loop=_four_wheel_closed_loop)
+
+ROVERS = {"planar": PLANAR, "four-wheel": FOUR_WHEEL, "four_wheel": FOUR_WHEEL}
+
+
+def get(name: "str | TuneRover | None") -> TuneRover:
+    if name is None:
+        return PLANAR
+    if isinstance(name, TuneRover):
+        return name
+    if name not in ROVERS:
+        raise UsageError(f"unknown rover '{name}' (known: planar, four-wheel)")
+    return ROVERS[name]
