@@ -101,32 +101,51 @@ def paper_params(dtype=None, **overrides) -> Params:
     return preset("paper", overrides, dtype=dtype)
 
 
-def validate(values: Mapping[str, float]) -> None:
-    """Raise ParameterError (one line) for a non-finite, negative or zero physical value."""
-    for key in PARAM_NAMES:
+def check_values(values: Mapping[str, float], names, positive, non_negative,
+                 kind: str = "") -> None:
+    """Raise ParameterError (one line) for a missing, non-finite, zero or negative value of
+    `names` (positive: must be > 0; non_negative: >= 0). kind: "four-wheel " etc. in messages.
+    Shared by both rovers' parameter modules."""
+    for key in names:
+        if key not in values:
+            raise ParameterError(f"{kind}parameter {key} is missing")
         v = float(values[key])
         if not math.isfinite(v):
             raise ParameterError(f"parameter {key} = {v} is not finite")
-        if key in _POSITIVE and v <= 0.0:
+        if key in positive and v <= 0.0:
             raise ParameterError(f"parameter {key} = {v} must be positive")
-        if key in _NON_NEGATIVE and v < 0.0:
+        if key in non_negative and v < 0.0:
             raise ParameterError(f"parameter {key} = {v} must not be negative")
-    if float(values["L0"]) <= 0:
-        raise ParameterError("parameter L0 must be positive")
+
+
+def validate(values: Mapping[str, float]) -> None:
+    """Raise ParameterError (one line) for a non-finite, negative or zero physical value."""
+    check_values(values, PARAM_NAMES, _POSITIVE, _NON_NEGATIVE)
+
+
+def build(cls, names, values: Mapping[str, float], dtype=None):
+    """A parameter pytree `cls` of scalar leaves `names` from plain values."""
+    dtype = dtype or jnp.result_type(float)
+    return cls(**{k: jnp.asarray(values[k], dtype=dtype) for k in names})
+
+
+def floats(params, names) -> dict[str, float]:
+    """Plain floats (for JSON metadata); batched params are not accepted."""
+    return {k: float(np.asarray(getattr(params, k))) for k in names}
 
 
 def from_dict(values: Mapping[str, float], dtype=None) -> Params:
-    dtype = dtype or jnp.result_type(float)
-    return Params(**{k: jnp.asarray(values[k], dtype=dtype) for k in PARAM_NAMES})
+    return build(Params, PARAM_NAMES, values, dtype)
 
 
 def to_dict(params: Params) -> dict[str, float]:
     """Plain floats (for JSON metadata); batched params are not accepted."""
-    return {k: float(np.asarray(getattr(params, k))) for k in PARAM_NAMES}
+    return floats(params, PARAM_NAMES)
 
 
-def parse_assignments(items) -> dict[str, float]:
-    """Parse `NAME=VALUE` strings (the `--set` option) into a dict, checking names."""
+def parse_assignments_of(items, names, kind: str = "") -> dict[str, float]:
+    """`NAME=VALUE` strings (the `--set` option) into a dict, checking names against
+    `names`; kind ("four-wheel " etc.) names the rover in the unknown-name message."""
     out: dict[str, float] = {}
     for item in items or ():
         for part in str(item).split(","):
@@ -136,10 +155,16 @@ def parse_assignments(items) -> dict[str, float]:
             if "=" not in part:
                 raise ParameterError(f"--set expects NAME=VALUE, got '{part}'")
             key, val = (s.strip() for s in part.split("=", 1))
-            if key not in PARAM_NAMES:
-                raise ParameterError(f"unknown parameter '{key}' (known: {', '.join(PARAM_NAMES)})")
+            if key not in names:
+                raise ParameterError(f"unknown {kind}parameter '{key}' "
+                                     f"(known: {', '.join(names)})")
             try:
                 out[key] = float(val)
             except ValueError:
                 raise ParameterError(f"parameter {key}: '{val}' is not a number") from None
     return out
+
+
+def parse_assignments(items) -> dict[str, float]:
+    """Parse `NAME=VALUE` strings (the `--set` option) into a dict, checking names."""
+    return parse_assignments_of(items, PARAM_NAMES)

@@ -24,14 +24,11 @@ Every quantity a fit may change is an array leaf named by its MODEL.md symbol, s
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Mapping
 
 import jax
-import jax.numpy as jnp
-import numpy as np
 
-from ..params import ParameterError
+from ..params import ParameterError, build, check_values, floats, parse_assignments_of
 
 
 @jax.tree_util.register_dataclass
@@ -79,16 +76,7 @@ PRESETS = {"paper": _PAPER}
 
 def validate(values: Mapping[str, float]) -> None:
     """Raise ParameterError (one line) for a missing, non-finite, zero or negative value."""
-    for key in PARAM_NAMES:
-        if key not in values:
-            raise ParameterError(f"four-wheel parameter {key} is missing")
-        v = float(values[key])
-        if not math.isfinite(v):
-            raise ParameterError(f"parameter {key} = {v} is not finite")
-        if key in _POSITIVE and v <= 0.0:
-            raise ParameterError(f"parameter {key} = {v} must be positive")
-        if key in _NON_NEGATIVE and v < 0.0:
-            raise ParameterError(f"parameter {key} = {v} must not be negative")
+    check_values(values, PARAM_NAMES, _POSITIVE, _NON_NEGATIVE, "four-wheel ")
 
 
 def preset(name: str = "paper", overrides: Mapping[str, float] | None = None,
@@ -112,31 +100,14 @@ def paper_four_wheel_params(dtype=None, **overrides) -> FourWheelParams:
 
 
 def from_dict(values: Mapping[str, float], dtype=None) -> FourWheelParams:
-    dtype = dtype or jnp.result_type(float)
-    return FourWheelParams(**{k: jnp.asarray(values[k], dtype=dtype) for k in PARAM_NAMES})
+    return build(FourWheelParams, PARAM_NAMES, values, dtype)
 
 
 def to_dict(params: FourWheelParams) -> dict[str, float]:
     """Plain floats (for JSON metadata); batched params are not accepted."""
-    return {k: float(np.asarray(getattr(params, k))) for k in PARAM_NAMES}
+    return floats(params, PARAM_NAMES)
 
 
 def parse_assignments(items) -> dict[str, float]:
     """`NAME=VALUE` strings (the `--set` option) into a dict, checking four-wheel names."""
-    out: dict[str, float] = {}
-    for item in items or ():
-        for part in str(item).split(","):
-            part = part.strip()
-            if not part:
-                continue
-            if "=" not in part:
-                raise ParameterError(f"--set expects NAME=VALUE, got '{part}'")
-            key, val = (s.strip() for s in part.split("=", 1))
-            if key not in PARAM_NAMES:
-                raise ParameterError(f"unknown four-wheel parameter '{key}' "
-                                     f"(known: {', '.join(PARAM_NAMES)})")
-            try:
-                out[key] = float(val)
-            except ValueError:
-                raise ParameterError(f"parameter {key}: '{val}' is not a number") from None
-    return out
+    return parse_assignments_of(items, PARAM_NAMES, "four-wheel ")
