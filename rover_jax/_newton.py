@@ -12,12 +12,19 @@ import jax.numpy as jnp
 
 
 def safeguarded_newton(residual, args, lo, hi, guess, iterations: int):
-    """Solve residual(w, args) = 0 elementwise for w in the bracket [lo, hi].
+    """Solve residual(w, args) = 0 elementwise for w in the bracket [lo, hi] (at most
+    `iterations` iterations).
 
     residual must be increasing in w (elementwise, each component depending on its own w
     only) with residual(lo) <= 0 <= residual(hi). Each iteration takes the Newton step when
-    it stays inside the current bracket and bisects otherwise, so it cannot diverge on a
-    saturating curve, where plain Newton overshoots by orders of magnitude.
+    it stays inside the current bracket and shrinks fast enough, and bisects otherwise
+    (Numerical Recipes' rtsafe), so it cannot diverge on a saturating curve, where plain
+    Newton overshoots by orders of magnitude, nor stall on one: from a saturated branch
+    (residual' = 1) the Newton step lands on the far end of the bracket, and from there back,
+    so Newton alone can alternate between the two ends without ever shrinking the bracket.
+    That happened at a force-loop start from rest on the four-wheel rover, whose tyre's
+    linear zone (0.025 rad/s of front-wheel spin) is 1e-4 of the bracket, and gave spin
+    rates of 7 rad/s and loop torques of 7e4 N m for a 2 N demand.
 
     The loop runs on stop-gradient inputs; one differentiable Newton step from its converged
     value carries the exact first derivative w.r.t. args (the residual vanishes there), so
@@ -27,17 +34,30 @@ def safeguarded_newton(residual, args, lo, hi, guess, iterations: int):
     lo, hi = jax.lax.stop_gradient((lo, hi))
     ones = jnp.ones_like(lo)
 
-    def body(_, carry):
-        w, lo, hi = carry
+    tol = float(jnp.finfo(lo.dtype).eps) ** (2.0 / 3.0)
+
+    def body(carry):
+        k, w, lo, hi, step_old, _ = carry
         r, dr = jax.jvp(lambda x: residual(x, args_sg), (w,), (ones,))
         lo = jnp.where(r < 0, w, lo)
         hi = jnp.where(r > 0, w, hi)
-        w_new = w - r / dr
-        inside = (w_new >= lo) & (w_new <= hi)
-        return jnp.where(inside, w_new, 0.5 * (lo + hi)), lo, hi
+        step = r / dr
+        w_new = w - step
+        newton = ((w_new >= lo) & (w_new <= hi)
+                  & (2.0 * jnp.abs(step) <= jnp.abs(step_old)))  # at least halves
+        step = jnp.where(newton, step, w - 0.5 * (lo + hi))
+        done = jnp.all(newton & (jnp.abs(step) <= tol * (1.0 + jnp.abs(w))))
+        return k + 1, jnp.where(newton, w_new, 0.5 * (lo + hi)), lo, hi, jnp.abs(step), done
 
+    def unfinished(carry):
+        return (carry[0] < iterations) & ~carry[5]
+
+    # A while loop that stops once every component has converged (relative Newton step
+    # below eps^(2/3), as the planar spin solve): warm starts take two or three iterations,
+    # a start on a saturated branch up to about twenty bisections and Newton steps.
     w0 = jnp.clip(jax.lax.stop_gradient(guess), lo, hi)
-    w, _, _ = jax.lax.fori_loop(0, iterations, body, (w0, lo, hi))
+    _, w, _, _, _, _ = jax.lax.while_loop(
+        unfinished, body, (0, w0, lo, hi, 2.0 * (hi - lo), False))
     w = jax.lax.stop_gradient(w)
     r, dr = jax.jvp(lambda x: residual(x, args), (w,), (ones,))
     return w - r / jax.lax.stop_gradient(dr)

@@ -301,7 +301,7 @@ def _recorder(load_transfer: bool):
 
 def closed_loop_rollout(params, gains: Gains, terrain: Terrain, trajectory: Trajectory,
                         duration: float, dt: float = 1e-3, *,
-                        config: FourWheelConfig | None = None, state0=None, substeps: int = 2,
+                        config: FourWheelConfig | None = None, state0=None, substeps: int = 1,
                         record: bool = True, record_every: int = 1, scheme: str = "imex",
                         ref=None) -> ClosedLoopResult:
     """Run the four-wheel two-layer controller for `duration` [s] at control period dt [s]
@@ -310,10 +310,11 @@ def closed_loop_rollout(params, gains: Gains, terrain: Terrain, trajectory: Traj
     duration, dt, substeps, record, record_every, scheme and the config's static fields are
     static; params, gains, terrain, trajectory and the limits may be traced, batched and
     differentiated. state0 defaults to rest at the origin heading yaw 0. substeps: integrator
-    steps per period; the default 2 (0.5 ms) because at 1 ms the IMEX step's spin/body solve
-    does not converge near standstill under the force loop once the wheels steer (measured:
-    loop torques chatter to 1e5 N m right after a start from rest; 2 substeps give 19 N m
-    peaks and 0.5 ms and 0.25 ms agree to 1e-6). Records (every
+    steps per period (default 1: dt = 1 ms). Until the spin solve of the four-wheel step got
+    the bisection safeguard and convergence test of `rover_jax._newton`, it stopped short
+    when a force loop switched on at rest, the loop torques chattered to 1e5 N m at 1 ms and
+    this default was 2; now 1 and 8 substeps give the same peak torques (30.5 / 91.5 N m)
+    and rms task errors within 0.2% on the short crab move of tune. Records (every
     record_every-th period, at its end): t, x, x_d, xd, force_des, delta, traction, lateral,
     normal_load, torque, omega, wrench, residual, utilisation.
     """

@@ -12,7 +12,7 @@ parameters, ideal force sensor, dt = 1 ms.
 
 Four-wheel rover (section 5, Figs 14-15; `four_wheel_control`), unless --no-four-wheel: from
 rest at the origin on flat ground, 12 s, paper gains, paper four-wheel preset, dt = 1 ms
-(2 integrator substeps), both steering laws (side-slip "slip" and the paper's eq 70):
+(1 integrator step per period), both steering laws (side-slip "slip" and the paper's eq 70):
 - "crab" (Figs 14-15: X(t), Y(t) desired vs actual): quintic moves of X by 3 m and Y by 2 m
   over 0.5-6.5 s (Fig 8's timing) with yaw held at 0, a straight diagonal that all four
   wheels steer to 33.7 degrees for;
@@ -387,7 +387,7 @@ def run(args) -> int:
               four_wheel_metrics(None, rec, stats, args.dt)
               for (name, law), (rec, stats) in fw_results.items()}
         fw["scenario"] = {
-            "duration_s": fw_duration, "dt_s": args.dt, "substeps": 2,
+            "duration_s": fw_duration, "dt_s": args.dt, "substeps": 1,
             "gains": "paper (M_des=I, K_d=20I, K_p=200I, K_F=200 per wheel)",
             "params": "four_wheel paper preset", "terrain": "flat", "sensor": "ideal",
             "steering": "slip: side slip supplies the lateral force (default); eq70: "

@@ -139,7 +139,7 @@ def _rms(res, k):
 
 
 def test_closed_loop_tracks_crab_and_turn(tracking_runs):
-    """Full four-wheel model (IMEX, 1 ms control period, 2 substeps, ideal force sensor),
+    """Full four-wheel model (IMEX, 1 ms control period and step, ideal force sensor),
     side-slip steering, paper gains: a 1.8 m diagonal crab move in 3 s (peak 1.1 m/s) and a
     quarter turn of 1 m minimum radius in 4.5 s (peak 1.5 m/s, 2.2 m/s^2 lateral, 73% of the
     friction the allocation may use) are tracked to RMS errors below 0.5 mm and 1 mrad

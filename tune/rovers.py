@@ -94,9 +94,9 @@ PLANAR = TuneRover(
 FOUR_WHEEL = TuneRover(
     name="four-wheel", params=fw_params, task=("X", "Y", "yaw"), term_task=("X", "Y", "yaw"),
     wheels=("fl", "fr", "rl", "rr"), paper_gains=FC.paper_four_wheel_gains,
-    # 1 cm, 1 cm and 0.01 rad of rms error count as one unit of the objective; a rollout
+    # 1 mm, 1 mm and 1 mrad of rms error count as one unit of the objective; a rollout
     # fails beyond 0.5 m or 0.5 rad of error. No arm: the effort is the wheel torques only.
-    objective=ObjectiveConfig(scales=(1e-2, 1e-2, 1e-2), weights=(1.0, 1.0, 1.0)),
+    objective=ObjectiveConfig(scales=(1e-3, 1e-3, 1e-3), weights=(1.0, 1.0, 1.0)),
     scenarios=FOUR_WHEEL_SCENARIOS, closed_loop=_four_wheel_closed_loop)
 
 ROVERS = {"planar": PLANAR, "four-wheel": FOUR_WHEEL, "four_wheel": FOUR_WHEEL}

@@ -131,19 +131,15 @@ class FourWheelScenario:
     (path "turn": straight, 90-degree left turn of minimum radius turn_radius, straight; yaw
     follows the path). The ground is flat (the model moves in the plane); the terrain
     distribution varies its friction scale. substeps: integrator steps per 1 ms control
-    period. 8 (0.125 ms), not the closed loop's default 2: on these scenarios' ground
-    (friction scale 0.6-1) the spin/body solve of the IMEX step does not converge near
-    standstill under the force loops at 2 or 4 substeps, and the loop torques chatter to
-    1e5 N m (measured on the short crab move: peaks 9e4-1.1e5 N m at 2 and 4 substeps on
-    three friction samples, 30.5 / 91.5 N m front / rear at 8), which would make the effort
-    term score the integrator, not the gains."""
+    period (1: measured on the short crab move, three friction samples and K_F 200 and 400,
+    1 and 8 substeps give the same peak torques and rms task errors within 0.2%)."""
 
     name: str = "short"
     rover: str = "four-wheel"
     path: str = "crab"
     duration: float = 2.0
     dt: float = 1e-3
-    substeps: int = 8
+    substeps: int = 1
     move_X: float = 0.6
     move_Y: float = 0.4
     turn_radius: float = 2.0

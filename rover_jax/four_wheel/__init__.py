@@ -23,8 +23,7 @@ API (wheel order fl, fr, rl, rr everywhere):
   --torque T_FL,T_FR,T_RL,T_RR with --steer D_F,D_R, --inputs LOG replay) and
   `rover-jax identify --rover four-wheel LOG` (identify/rovers.py).
 
-- `rover-jax montecarlo / sweep / tune --rover four-wheel` (tune/rovers.py); tuning is not yet
-  usable (the loop torques chatter once K_F rises; README).
+- `rover-jax tune / sweep / montecarlo --rover four-wheel` (tune/rovers.py).
 
 Not built: the suspension corner per wheel (z, pitch, roll, susp_* of the log schema) and
 non-flat terrain.

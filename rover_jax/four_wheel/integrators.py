@@ -40,8 +40,13 @@ from .model import FourWheelState
 
 _GAMMA = 1.0 - 2.0**-0.5
 _DELTA = 1.0 - 1.0 / (2.0 * _GAMMA)
-SPIN_ITERATIONS = 12  # first spin solve of a stage (cold start)
-SPIN_WARM_ITERATIONS = 4  # spin solves after each body Newton step (start next to the root)
+# Budgets of the spin solves (each stops once converged, `rover_jax._newton`): the first of
+# a stage, and those after each body Newton step. A start on a saturated branch (a force
+# loop switching on at rest) needs up to about twenty bisections and Newton steps, since
+# the front tyre's linear zone is 1e-4 of the bracket; with 12 and 4 the solve stopped
+# short there and the loop torques chattered to 1e5 N m at 1 ms.
+SPIN_ITERATIONS = 40
+SPIN_WARM_ITERATIONS = 40
 BODY_ITERATIONS = 3  # Newton steps on the body twist per stage
 
 
