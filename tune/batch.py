@@ -20,7 +20,6 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from rover_jax import controller as C
-from rover_jax.params import Params
 
 from . import rovers
 from .objective import ObjectiveConfig, rollout_metrics
@@ -37,11 +36,6 @@ def enable_compilation_cache(path: str | None = None) -> str:
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     return path
-
-
-def controller_config(dtype=DTYPE) -> C.ControllerConfig:
-    """The planar controller's limits used by tune (see tune/rovers.py)."""
-    return rovers._planar_config(dtype)
 
 
 def cast(tree, dtype=None):

@@ -29,8 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from rover_jax.cli import UsageError
-from . import rovers
 
+from . import rovers
 from .batch import DTYPE, evaluate
 from .gains_io import gains_to_dict
 from .objective import ObjectiveConfig, summarize
@@ -42,7 +42,7 @@ QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
 def parse_vary(text: str | None, rover: "str | rovers.TuneRover | None" = None) -> dict:
     """{name: (mode, lo, hi)} with mode 'abs' or 'rel' (names: the rover's parameters,
     default planar); raises UsageError."""
-    PARAM_NAMES = rovers.get(rover).params.PARAM_NAMES
+    names = rovers.get(rover).params.PARAM_NAMES
     out = {}
     for part in (text or "").split(","):
         part = part.strip()
@@ -52,8 +52,8 @@ def parse_vary(text: str | None, rover: "str | rovers.TuneRover | None" = None) 
         name = name.strip()
         if not eq or ":" not in rng:
             raise UsageError(f"--vary expects NAME=LO:HI or NAME=xLO:HI, got '{part}'")
-        if name not in PARAM_NAMES:
-            raise UsageError(f"--vary: unknown parameter '{name}' (known: {', '.join(PARAM_NAMES)})")
+        if name not in names:
+            raise UsageError(f"--vary: unknown parameter '{name}' (known: {', '.join(names)})")
         rng = rng.strip()
         mode = "rel" if rng[:1] in "xX" else "abs"
         lo_s, _, hi_s = (rng[1:] if mode == "rel" else rng).partition(":")

@@ -34,7 +34,7 @@ from rover_jax.cli import UsageError
 from rover_jax.four_wheel import params as fw_params
 
 from .objective import ObjectiveConfig
-from .scenarios import FourWheelScenario, Scenario, SCENARIOS, FOUR_WHEEL_SCENARIOS
+from .scenarios import FOUR_WHEEL_SCENARIOS, SCENARIOS, FourWheelScenario, Scenario
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -59,14 +59,15 @@ class TuneRover:
         return tuple(f"e_{n}" for n in self.term_task) + ("effort", "saturation", "liftoff")
 
 
-def _planar_config(dtype) -> C.ControllerConfig:
+def planar_config(dtype) -> C.ControllerConfig:
+    """The planar controller's limits in tune: torque limits, friction use 0.9, split damping 1."""
     return C.ControllerConfig(T_max=jnp.asarray(C.DEFAULT_T_MAX, dtype),
                               friction_use=jnp.asarray(0.9, dtype),
                               split_damping=jnp.asarray(1.0, dtype))
 
 
 def _planar_closed_loop(scenario: Scenario, gains, params, terrain):
-    config = _planar_config(params.m0.dtype)
+    config = planar_config(params.m0.dtype)
     traj = scenario.trajectory(params, params.m0.dtype)
     res = C.closed_loop_rollout(params, gains, terrain, traj, scenario.duration, scenario.dt,
                                 config=config, record_every=scenario.record_every)
