@@ -252,7 +252,7 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
         x_start = result.x
 
     def segment_rms(x):
-        r = np.asarray(rj(x)[0])[:n_data].reshape(S, rows_per_seg)
+        r = res(x)[:n_data].reshape(S, rows_per_seg)
         counted = np.maximum(seg.mask.reshape(S, -1).sum(1), 1)
         return np.sqrt(np.sum(r * r, axis=1) / counted)
 

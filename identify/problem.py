@@ -123,11 +123,15 @@ class Problem:
     def _outputs(self, theta, states):
         return _outputs_jit(*self._args(theta, states), **self._static)
 
+    @staticmethod
+    def _point(theta, states):
+        return (np.asarray(theta, dtype=float).tobytes(), np.asarray(states, dtype=float).tobytes())
+
     def _jvps(self, theta, states):
         # The last point's outputs and tangents are kept: a solve starts where the previous
         # one stopped (a continuation stage, a restart check, the validation refit), and
         # only the assembly depends on the weights that change between them.
-        key = (np.asarray(theta, dtype=float).tobytes(), np.asarray(states, dtype=float).tobytes())
+        key = self._point(theta, states)
         if self._last_jvps is None or self._last_jvps[0] != key:
             out = _tangents_jit(*self._args(theta, states), **self._static)
             self._last_jvps = (key, jax.tree_util.tree_map(np.asarray, out))
@@ -207,11 +211,8 @@ class Problem:
     def predictions(self, theta, states):
         """Model outputs (S, L + 1, C) and segment end states: from the kept Jacobian
         evaluation when it is at this point, else one primal rollout."""
-        if self._last_jvps is not None:
-            key = (np.asarray(theta, dtype=float).tobytes(),
-                   np.asarray(states, dtype=float).tobytes())
-            if self._last_jvps[0] == key:
-                return self._last_jvps[1][0]
+        if self._last_jvps is not None and self._last_jvps[0] == self._point(theta, states):
+            return self._last_jvps[1][0]
         pred, end = self._outputs(jnp.asarray(theta), jnp.asarray(states))
         return np.asarray(pred), np.asarray(end)
 

@@ -31,14 +31,14 @@ class SolveResult:
     residual: np.ndarray | None = None
 
 
-def levenberg_marquardt(residual_and_jacobian: Callable, residual: Callable | None, x0: np.ndarray,
+def levenberg_marquardt(residual_and_jacobian: Callable, residual: Callable, x0: np.ndarray,
                         free: np.ndarray, rows: np.ndarray | None = None, max_iter: int = 50,
                         ftol: float = 1e-6, xtol: float = 1e-9, progress: Callable | None = None
                         ) -> SolveResult:
     """Levenberg-Marquardt with Marquardt's diagonal scaling and Nielsen's damping update.
 
-    residual_and_jacobian(x) -> (r, J) over all rows and all columns; residual(x) -> r, or
-    None to evaluate trial points with their Jacobian.
+    residual_and_jacobian(x) -> (r, J) over all rows and all columns; residual(x) -> r, which
+    evaluates the trial points (a rejected one then costs no Jacobian).
     Columns with no sensitivity (a parameter the data cannot see) get a floor on their
     scaling so the step stays finite; they simply do not move.
     """
@@ -67,13 +67,7 @@ def levenberg_marquardt(residual_and_jacobian: Callable, residual: Callable | No
                 continue
             x_new = x.copy()
             x_new[free] += step
-            if residual is None:
-                # Trial points are evaluated with their Jacobian: an accepted step (most of
-                # them) then needs no second evaluation, and only one function is compiled.
-                r_full, J_full = residual_and_jacobian(x_new)
-                r_new = r_full[sel]
-            else:
-                r_new = residual(x_new)[sel]
+            r_new = residual(x_new)[sel]
             cost_new = 0.5 * float(r_new @ r_new) if np.all(np.isfinite(r_new)) else np.inf
             predicted = -(g @ step) - 0.5 * step @ A @ step
             rho = (cost - cost_new) / predicted if predicted > 0 else -1.0
@@ -100,22 +94,15 @@ def levenberg_marquardt(residual_and_jacobian: Callable, residual: Callable | No
             break
         if stalled:
             converged, message = True, "predicted and actual relative decrease below ftol"
-            if cost_new < cost:
-                x, cost = x_new, cost_new
-                if residual is None:
-                    r, J = r_new, J_full[sel][:, free]
-                else:
-                    r, J = residual_and_jacobian(x)
-                    r, J = r[sel], J[sel][:, free]
-            break
+            if not cost_new < cost:
+                break
         x_prev_cost = cost
         x = x_new
-        if residual is None:
-            r, J = r_new, J_full[sel][:, free]
-        else:
-            r, J = residual_and_jacobian(x)
-            r, J = r[sel], J[sel][:, free]
+        r, J = residual_and_jacobian(x)
+        r, J = r[sel], J[sel][:, free]
         cost = 0.5 * float(r @ r)
+        if stalled:
+            break  # at the last, slightly better point
         history.append((it, cost, time.perf_counter() - start))
         if progress is not None:
             progress(it, cost)

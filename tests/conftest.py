@@ -19,7 +19,7 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
 _KERNELS = os.path.join(os.path.abspath(os.path.join(os.path.dirname(__file__), "..",
                                                      ".pytest_cache")), "jupyter")
 os.makedirs(os.path.join(_KERNELS, "kernels", "python3"), exist_ok=True)
-# Written to a private file and renamed into place: pytest-xdist workers run this at once.
+# Written to a private file and renamed into place: concurrent pytest runs never see half a file.
 _SPEC = os.path.join(_KERNELS, "kernels", "python3", "kernel.json")
 with open(f"{_SPEC}.{os.getpid()}", "w", encoding="utf-8") as _fh:
     json.dump({"argv": [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],

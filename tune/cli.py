@@ -81,8 +81,6 @@ def run(args) -> int:
 
 
 def _setup(args):
-    from rover_jax.params import ParameterError
-
     from . import batch, rovers, scenarios
 
     if not args.no_cache:
@@ -94,10 +92,7 @@ def _setup(args):
         raise UsageError(str(err.args[0])) from None
     if scenario.duration <= 0 or scenario.steps % scenario.record_every:
         raise UsageError(f"--duration must be a positive multiple of {scenario.record_every * scenario.dt} s")
-    try:
-        params = rover.nominal(rover.params.parse_assignments(args.set), batch.DTYPE)
-    except ParameterError as err:
-        raise UsageError(str(err)) from None
+    params = rover.nominal(rover.params.parse_assignments(args.set), batch.DTYPE)
     say = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     return scenario, params, say
 
@@ -238,9 +233,8 @@ def run_montecarlo(args) -> int:
             print(f"  rms error {name}: p50 {e['p50']:.3g}  p95 {e['p95']:.3g}")
     if res["bands"]:
         report.bands_figure(os.path.join(args.out, "bands.png"), res["t"], res["bands"], MC.QUANTILES)
-    terms = rovers.get(args.rover).terms
     report.histograms(os.path.join(args.out, "metrics.png"), MC.load(args.out),
-                      ("objective", terms[0], terms[1 if args.rover == "four-wheel" else 2], "effort"))
+                      ("objective",) + rovers.get(args.rover).headline + ("effort",))
     _write_json(args.json, {"summary": s, "timing": timing, "quantiles": list(MC.QUANTILES),
                             "t": res["t"], "bands": res["bands"]})
     return 0

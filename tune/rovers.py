@@ -7,7 +7,8 @@ brings
 - `params`: its parameter module (PARAM_NAMES, preset, from_dict, to_dict,
   parse_assignments), so `--set` and `--vary` take its MODEL.md symbols;
 - `task`: the names of the three controlled task coordinates, `term_task` their names in
-  the objective's error terms e_<name>, and `wheels`: the force loops (the length of K_F);
+  the objective's error terms e_<name>, `headline` the two error terms the Monte Carlo
+  histograms show, and `wheels`: the force loops (the length of K_F);
 - `paper_gains(dtype)`, the default gains, and `objective`, the default ObjectiveConfig
   (error scales in the units of its task);
 - `scenarios`: the named scenarios (scenarios.py) of that rover;
@@ -25,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Callable
 
+import jax
 import jax.numpy as jnp
 
 from rover_jax import controller as C
@@ -46,6 +48,7 @@ class TuneRover:
     task: tuple[str, str, str]  # task coordinates (Monte Carlo bands, messages)
     term_task: tuple[str, str, str]  # their short names in the objective's terms e_<name>
     wheels: tuple[str, ...]
+    headline: tuple[str, str]  # the two error terms Monte Carlo's histograms show
     paper_gains: Callable
     objective: ObjectiveConfig
     scenarios: dict
@@ -59,11 +62,15 @@ class TuneRover:
         return tuple(f"e_{n}" for n in self.term_task) + ("effort", "saturation", "liftoff")
 
 
+def _in_dtype(config, dtype):
+    """A controller config's array leaves (its limits) in the rollout's dtype."""
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), config)
+
+
 def planar_config(dtype) -> C.ControllerConfig:
-    """The planar controller's limits in tune: torque limits, friction use 0.9, split damping 1."""
-    return C.ControllerConfig(T_max=jnp.asarray(C.DEFAULT_T_MAX, dtype),
-                              friction_use=jnp.asarray(0.9, dtype),
-                              split_damping=jnp.asarray(1.0, dtype))
+    """The planar controller's default limits (torque limits, friction use 0.9, split
+    damping 1 m) in `dtype`."""
+    return _in_dtype(C.ControllerConfig(), dtype)
 
 
 def _planar_closed_loop(scenario: Scenario, gains, params, terrain):
@@ -76,10 +83,7 @@ def _planar_closed_loop(scenario: Scenario, gains, params, terrain):
 
 def _four_wheel_closed_loop(scenario: FourWheelScenario, gains, params, terrain):
     dtype = params.m.dtype
-    config = FC.FourWheelConfig(T_max=jnp.asarray(FC.DEFAULT_T_MAX, dtype),
-                                friction_use=jnp.asarray(0.9, dtype),
-                                steer_rate=jnp.asarray(3.0, dtype),
-                                hold_force=jnp.asarray(1.0, dtype))
+    config = _in_dtype(FC.FourWheelConfig(), dtype)
     traj = scenario.trajectory(params, dtype)
     res = FC.closed_loop_rollout(params, gains, terrain, traj, scenario.duration, scenario.dt,
                                  config=config, substeps=scenario.substeps,
@@ -88,13 +92,15 @@ def _four_wheel_closed_loop(scenario: FourWheelScenario, gains, params, terrain)
 
 
 PLANAR = TuneRover(
-    name="planar", params=planar_params, task=("X", "theta", "z_ee"), term_task=("X", "theta", "z"), wheels=("front", "rear"),
+    name="planar", params=planar_params, task=("X", "theta", "z_ee"),
+    term_task=("X", "theta", "z"), wheels=("front", "rear"),
+    headline=("e_X", "e_z"),  # pitch is not controllable on level ground (docs/controller.md)
     paper_gains=C.paper_gains, objective=ObjectiveConfig(), scenarios=SCENARIOS,
     closed_loop=_planar_closed_loop)
 
 FOUR_WHEEL = TuneRover(
     name="four-wheel", params=fw_params, task=("X", "Y", "yaw"), term_task=("X", "Y", "yaw"),
-    wheels=("fl", "fr", "rl", "rr"), paper_gains=FC.paper_four_wheel_gains,
+    wheels=("fl", "fr", "rl", "rr"), headline=("e_X", "e_Y"), paper_gains=FC.paper_four_wheel_gains,
     # 1 mm, 1 mm and 1 mrad of rms error count as one unit of the objective; a rollout
     # fails beyond 0.5 m or 0.5 rad of error. No arm: the effort is the wheel torques only.
     objective=ObjectiveConfig(scales=(1e-3, 1e-3, 1e-3), weights=(1.0, 1.0, 1.0)),

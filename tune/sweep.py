@@ -22,9 +22,15 @@ from . import rovers
 from .batch import DTYPE, broadcast, cast, evaluate
 from .objective import ObjectiveConfig
 
-_COORDS = {"X": 0, "theta": 1, "z_ee": 2, "z": 2, "front": 0, "rear": 1, "both": -1}
-# The four-wheel rover's task (X, Y, yaw) and wheels (fl, fr, rl, rr); "all": every wheel.
-_COORDS_4 = {"X": 0, "Y": 1, "yaw": 2, "fl": 0, "fr": 1, "rl": 2, "rr": 3, "all": -1, "both": -1}
+
+
+def _coordinates(rover: rovers.TuneRover) -> dict:
+    """Axis coordinate names: the rover's task coordinates (and their short names in the
+    objective terms: z for z_ee) and wheels (front, rear / fl, fr, rl, rr); both or all:
+    every wheel's K_F."""
+    out = {n: i for names in (rover.task, rover.term_task) for i, n in enumerate(names)}
+    out.update({w: i for i, w in enumerate(rover.wheels)}, both=-1, all=-1)
+    return out
 
 
 class Axis(NamedTuple):
@@ -38,8 +44,8 @@ class Axis(NamedTuple):
 
 
 def parse_axis(text: str, linear: bool = False, rover=None) -> Axis:
-    four = rovers.get(rover) is rovers.FOUR_WHEEL
-    coords, n_wheels = (_COORDS_4, 4) if four else (_COORDS, 2)
+    rover = rovers.get(rover)
+    coords, n_wheels = _coordinates(rover), len(rover.wheels)
     try:
         head, rng = text.split("=", 1)
         name, _, coord = head.partition(":")
