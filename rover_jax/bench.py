@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .cli import UsageError
+from .devices import shard_if_divisible
 
 DTYPES = ("float32", "float64")
 FULL = dict(batches=(1, 16, 256, 4096, 8192), steps=500, grad_batch=64, grad_steps=200,
@@ -158,7 +159,7 @@ def measure_open_loop(dtype_name: str, batches, steps: int):
     fwd = _forward_fn(terrain)
     rates, compile_s = {}, None
     for B in batches:
-        pb = _params_batch(dtype, B)
+        pb = shard_if_divisible(_params_batch(dtype, B), B)
         compiled, c = _compile(fwd, pb, inputs)
         if compile_s is None:
             compile_s = c
@@ -176,7 +177,7 @@ def measure_grad(dtype_name: str, batch: int, steps: int) -> float:
     dtype = jnp.dtype(dtype_name)
     terrain = _terrain(dtype)
     inputs = _inputs(dtype, steps)
-    pb = _params_batch(dtype, batch)
+    pb = shard_if_divisible(_params_batch(dtype, batch), batch)
     fwd, _ = _compile(_forward_fn(terrain), pb, inputs)
     t_fwd = _time(fwd, pb, inputs, repeats=3)
     grad, c = _compile(jax.grad(_loss_fn(terrain)), pb, inputs)
@@ -342,8 +343,9 @@ def _print_table(result, compile_by_dtype, grad_by_dtype, memory, wall, cfg) -> 
     out = sys.stdout
     np_rate = result["numpy_steps_per_s"]
     print(f"rover-jax bench ({'quick' if cfg.get('quick') else 'full'}; "
-          f"dt = {DT:g} s, {cfg['steps']} steps, terrain {TERRAIN}, device {jax.devices()[0]})",
-          file=out)
+          f"dt = {DT:g} s, {cfg['steps']} steps, terrain {TERRAIN}, "
+          f"{len(jax.devices())} {jax.devices()[0].platform} device(s), batches split over "
+          f"them where they divide it)", file=out)
     print(f"{'':10s}{'batch':>8s}{'open loop':>16s}{'closed loop':>16s}{'vs numpy':>12s}", file=out)
     for d, rates in result["open_loop"].items():
         for B, r in rates.items():

@@ -14,6 +14,10 @@ import os
 import sys
 import traceback
 
+# Commands whose work is a batch of rollouts: they get one CPU device per core
+# (`rover_jax.devices`), which must be asked for before JAX starts.
+BATCH_COMMANDS = ("bench", "tune", "sweep", "montecarlo")
+
 # Subcommand modules, in the order they appear in --help.
 SUBCOMMAND_MODULES = (
     "rover_jax.simulate",
@@ -117,6 +121,10 @@ def main(argv=None) -> int:
     if run is None:
         parser.print_help(sys.stderr)
         return 2
+    if args.command in BATCH_COMMANDS:
+        from .devices import expose_cpu_cores
+
+        expose_cpu_cores()
     bad_input = _bad_input_errors()
     enable_compilation_cache()
     try:

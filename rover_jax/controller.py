@@ -41,6 +41,7 @@ import jax.numpy as jnp
 
 from . import model
 from .actuators import ForceLoop
+from .devices import shard_if_divisible
 from .model import State, StaticRef
 from .params import Params, paper_params
 from .rollout import initial_state, rollout, uniform_inputs
@@ -457,7 +458,7 @@ def closed_loop_bench_rollout(batch: int, steps: int, dtype=jnp.float32, grad: b
                        polynomial_move(jnp.zeros(3, dtype), jnp.stack([d, zero, 0.05 * d]),
                                        jnp.asarray(0.0, dtype), jnp.asarray(2.0, dtype), dtype))
 
-    trajs = jax.vmap(one_traj)(dist)
+    trajs = shard_if_divisible(jax.vmap(one_traj)(dist), batch)
     gains = paper_gains(dtype)
     config = ControllerConfig(T_max=jnp.asarray(DEFAULT_T_MAX, dtype),
                               friction_use=jnp.asarray(0.9, dtype),

@@ -130,6 +130,18 @@ def strut_lengths_and_points(params: Params, ref: StaticRef, local, qb):
                       W_x[0], W_z[0], W_x[1], W_z[1], l[0], l[1]])
 
 
+def matvec(A, x):
+    """A @ x written out term by term: under vmap XLA's CPU backend turns a batch of tiny
+    matrix products into batched dot calls that do not fuse with their neighbours (the mass
+    matrix's einsum alone took 11% of a step); elementwise terms fuse."""
+    return sum(A[..., j] * x[j] for j in range(x.shape[0]))
+
+
+def vecmat(x, A):
+    """x @ A written out term by term (see `matvec`)."""
+    return sum(x[i] * A[i] for i in range(x.shape[0]))
+
+
 def _smooth_positive(x, eps=_LIFTOFF_EPS):
     return 0.5 * (x + jnp.sqrt(x * x + eps * eps))
 
@@ -183,8 +195,8 @@ def _kappa(kin: Kinematics, qbd):
     thd, bd = qbd[2], qbd[2] + qbd[3]
     l = kin.pos[8:10]
     k_Ax, k_Az = -c * ca * thd**2, -c * sa * thd**2
-    ld = kin.jac[8:10] @ qbd
-    Wd_x = kin.jac[jnp.array([4, 6])] @ qbd
+    ld = matvec(kin.jac[8:10], qbd)
+    Wd_x = matvec(kin.jac[jnp.array([4, 6])], qbd)
     k_l = ((k_Az - h1 * k_Ax + 2 * ld * thd * (sa - h1 * ca) - h2 * Wd_x**2) / D
            + l * thd**2)
     k_Wx = k_Ax + k_l * sa + 2 * ld * ca * thd - l * sa * thd**2
@@ -248,7 +260,7 @@ def with_rates(params: Params, ref: StaticRef, kin: Kinematics, q, qbd) -> Kinem
     """The rate-dependent parts of `kin` (velocities, velocity-product accelerations, strut
     forces, normal loads, tread speeds) for new chassis rates qbd at the same configuration;
     exact, and cheap: the configuration (and its terrain lookups) is reused."""
-    vel = kin.jac @ qbd
+    vel = matvec(kin.jac, qbd)
     l, ld = kin.pos[8:10], vel[8:10]
     K = jnp.stack([params.K_F, params.K_R])
     C = jnp.stack([params.C_F, params.C_R])
@@ -284,7 +296,7 @@ def mass_matrix(params: Params, kin: Kinematics):
     """(4, 4) mass matrix of q_b = (X, Z, theta, psi), wheel masses included."""
     m = _body_masses(params)
     Jp = kin.jac[:8].reshape(4, 2, 4)
-    M = jnp.einsum("k,kia,kib->ab", m, Jp, Jp)
+    M = sum(m[k] * Jp[k, i][:, None] * Jp[k, i][None, :] for k in range(4) for i in range(2))
     e_theta = jnp.array([0.0, 0.0, 1.0, 0.0], dtype=M.dtype)
     e_arm = jnp.array([0.0, 0.0, 1.0, 1.0], dtype=M.dtype)
     return M + params.J0 * jnp.outer(e_theta, e_theta) + params.J_arm * jnp.outer(e_arm, e_arm)
@@ -295,17 +307,17 @@ def bias_forces(params: Params, kin: Kinematics):
     m = _body_masses(params)
     Jp = kin.jac[:8].reshape(4, 2, 4)
     acc = kin.kappa[:8].reshape(4, 2) + jnp.stack([jnp.zeros_like(params.g), params.g])
-    return jnp.einsum("k,kia,ki->a", m, Jp, acc)
+    return sum(m[k] * acc[k, i] * Jp[k, i] for k in range(4) for i in range(2))
 
 
 def strut_forces(kin: Kinematics):
     """(4,) generalised force of the two struts (spring and damper) on q_b."""
-    return kin.strut_force @ kin.jac[8:10]
+    return vecmat(kin.strut_force, kin.jac[8:10])
 
 
 def traction_forces(kin: Kinematics, traction):
     """(4,) generalised force of the tyre tractions on q_b through the wheel centres."""
-    return traction @ kin.jac[jnp.array([4, 6])]
+    return vecmat(traction, kin.jac[jnp.array([4, 6])])
 
 
 def motor_forces(torques, tau_arm):

@@ -102,3 +102,28 @@ def test_float32_agrees_with_float64():
     err = np.max(np.abs(np.asarray(out32, dtype=np.float64) - np.asarray(out64)) / scale)
     print(f"\nfloat32 vs float64 after {K} steps: max scaled error {err:.1e}")
     assert err < 2e-5  # measured 2.6e-7 over 50 IMEX steps; float32 epsilon is 6e-8
+
+
+def _devices_in_subprocess(env_extra):
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "ROVER_JAX_CPU_DEVICES")}
+    env.update(env_extra, JAX_PLATFORMS="cpu")
+    code = ("from rover_jax.devices import expose_cpu_cores, shard_if_divisible\n"
+            "n = expose_cpu_cores()\n"
+            "import jax, jax.numpy as jnp\n"
+            "x = shard_if_divisible(jnp.arange(6.0), 6)\n"
+            "print(n, len(jax.devices()), len(x.sharding.device_set))\n")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True)
+    return [int(v) for v in out.stdout.split()]
+
+
+def test_batch_commands_get_one_cpu_device_per_core_when_asked():
+    assert _devices_in_subprocess({"ROVER_JAX_CPU_DEVICES": "3"}) == [3, 3, 3]
+    assert _devices_in_subprocess({"ROVER_JAX_CPU_DEVICES": "1"}) == [1, 1, 1]
+    # A device count the user already put in XLA_FLAGS wins.
+    flags = {"ROVER_JAX_CPU_DEVICES": "3", "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    assert _devices_in_subprocess(flags) == [1, 2, 2]

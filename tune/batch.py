@@ -17,9 +17,10 @@ import os
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import Mesh
 
 from rover_jax import controller as C
+from rover_jax.devices import batch_mesh, shard_batch
 
 from . import rovers
 from .objective import ObjectiveConfig, rollout_metrics
@@ -78,14 +79,12 @@ def _batched(scenario: Scenario, cfg: ObjectiveConfig, keep_x: bool):
 
 
 def mesh(devices=None) -> Mesh:
-    devices = jax.local_devices() if devices is None else devices
-    return Mesh(np.asarray(devices), ("batch",))
+    return batch_mesh(devices)
 
 
 def shard(tree, mesh_: Mesh):
     """device_put every leaf with its leading (batch) axis split over the mesh."""
-    sharding = NamedSharding(mesh_, PartitionSpec("batch"))
-    return jax.device_put(tree, sharding)
+    return shard_batch(tree, mesh_)
 
 
 def _pad(tree, n_to: int):

@@ -1,0 +1,64 @@
+"""Devices for batched work: every CPU core as a JAX device, and a mesh over the batch axis.
+
+XLA's CPU backend runs one program on one device mostly on one thread: a batched rollout is
+a long chain of small fused loops over the batch, and the thread pool only overlaps
+independent ones (about 1.5 cores busy on a 2-core machine). Exposing each core as its own
+CPU device (`--xla_force_host_platform_device_count`) and splitting the batch over them with
+`jax.sharding` runs one slice of the batch per core. It has to be set before JAX starts its
+backends, so the command line does it first thing for the batch commands (bench, tune, sweep,
+montecarlo). ROVER_JAX_CPU_DEVICES=N chooses the count (1 turns it off); an XLA_FLAGS that
+already sets the count wins. GPU runs are unaffected: the flag only concerns the host
+platform, and meshes are built over `jax.local_devices()` of the default backend.
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+_FLAG = "--xla_force_host_platform_device_count"
+
+
+def cpu_core_count() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+def expose_cpu_cores() -> int:
+    """Ask XLA for one CPU device per core (see the module doc). Returns the count asked for
+    (1: nothing changed). Without effect once JAX has initialised its backends."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if _FLAG in flags:
+        return 1
+    wanted = os.environ.get("ROVER_JAX_CPU_DEVICES", "")
+    n = int(wanted) if wanted.strip().isdigit() else cpu_core_count()
+    if n <= 1:
+        return 1
+    os.environ["XLA_FLAGS"] = f"{flags} {_FLAG}={n}".strip()
+    return n
+
+
+def batch_mesh(devices=None) -> Mesh:
+    """A one-axis mesh ("batch") over the local devices."""
+    devices = jax.local_devices() if devices is None else devices
+    return Mesh(np.asarray(devices), ("batch",))
+
+
+def shard_batch(tree, mesh: Mesh | None = None):
+    """device_put every leaf with its leading (batch) axis split over the mesh."""
+    mesh = batch_mesh() if mesh is None else mesh
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec("batch")))
+
+
+def shard_if_divisible(tree, batch: int):
+    """`shard_batch` over all local devices when there are several and they divide the
+    batch; otherwise the tree unchanged (one device)."""
+    n = len(jax.local_devices())
+    if n > 1 and batch % n == 0:
+        return shard_batch(tree)
+    return tree
