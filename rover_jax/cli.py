@@ -15,7 +15,8 @@ import sys
 import traceback
 
 # Commands whose work is a batch of rollouts: they get one CPU device per core
-# (`rover_jax.devices`), which must be asked for before JAX starts.
+# (`rover_jax.devices`), asked for before JAX starts. Not identify: splitting its segments
+# over two devices made the example fit 1.6x slower (166 s against 106 s from cold).
 BATCH_COMMANDS = ("bench", "tune", "sweep", "montecarlo")
 
 # Subcommand modules, in the order they appear in --help.

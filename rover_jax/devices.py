@@ -5,8 +5,8 @@ a long chain of small fused loops over the batch, and the thread pool only overl
 independent ones (about 1.5 cores busy on a 2-core machine). Exposing each core as its own
 CPU device (`--xla_force_host_platform_device_count`) and splitting the batch over them with
 `jax.sharding` runs one slice of the batch per core. It has to be set before JAX starts its
-backends, so the command line does it first thing for the batch commands (bench, tune, sweep,
-montecarlo). ROVER_JAX_CPU_DEVICES=N chooses the count (1 turns it off); an XLA_FLAGS that
+backends, so the command line does it first thing for the batch commands (bench, tune,
+sweep, montecarlo). ROVER_JAX_CPU_DEVICES=N chooses the count (1 turns it off); an XLA_FLAGS that
 already sets the count wins. GPU runs are unaffected: the flag only concerns the host
 platform, and meshes are built over `jax.local_devices()` of the default backend.
 """
