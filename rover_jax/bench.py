@@ -8,7 +8,9 @@ Measured in one run, for float32 and float64:
   no records kept;
 - grad_over_forward: wall time of the reverse-mode gradient (jax.grad, all parameters) of a
   loss on the final states of a batched rollout, over the time of the forward rollout;
-- peak memory of that gradient for 64 rovers over 20 s at dt = 1 ms, from XLA's compiled
+- closed_loop_grad_over_forward (per dtype): the same ratio for the batch-mean tracking loss
+  of a closed-loop rollout, differentiated with respect to the gains;
+- peak memory of the open-loop gradient for 64 rovers over 20 s at dt = 1 ms, from XLA's compiled
   memory analysis (arguments + outputs + temporaries, in bytes);
 - numpy_steps_per_s: the plain NumPy port of the same model and IMEX step
   (`rover_jax._numpy_ref`), one rover at a time, and the speed-up of the batched JAX rollout
@@ -35,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .cli import UsageError
-from .devices import shard_if_divisible
+from .devices import per_device, shard_if_divisible
 
 DTYPES = ("float32", "float64")
 FULL = dict(batches=(1, 16, 256, 4096, 8192), steps=500, grad_batch=64, grad_steps=200,
@@ -114,14 +116,22 @@ def _forward_fn(terrain):
     return jax.vmap(one, in_axes=(0, None))
 
 
-def _loss_fn(terrain):
-    forward = _forward_fn(terrain)
+def _loss_fn(terrain, forward=None):
+    forward = _forward_fn(terrain) if forward is None else forward
 
     def loss(params, inputs):
         final = forward(params, inputs)
         return jnp.mean(final.q[:, 0] ** 2 + final.q[:, 2] ** 2 + final.qd[:, 0] ** 2)
 
     return loss
+
+
+def _split(forward, params_batch, batch: int):
+    """The batched forward rollout run per device on its slice of the rovers, when the local
+    devices divide the batch (`rover_jax.devices.per_device`); else as it is."""
+    if len(jax.devices()) > 1 and batch % len(jax.devices()) == 0:
+        return per_device(forward, (True, False)), shard_if_divisible(params_batch, batch)
+    return forward, params_batch
 
 
 def _block(x):
@@ -156,10 +166,9 @@ def measure_open_loop(dtype_name: str, batches, steps: int):
     dtype = jnp.dtype(dtype_name)
     terrain = _terrain(dtype)
     inputs = _inputs(dtype, steps)
-    fwd = _forward_fn(terrain)
     rates, compile_s = {}, None
     for B in batches:
-        pb = shard_if_divisible(_params_batch(dtype, B), B)
+        fwd, pb = _split(_forward_fn(terrain), _params_batch(dtype, B), B)
         compiled, c = _compile(fwd, pb, inputs)
         if compile_s is None:
             compile_s = c
@@ -177,10 +186,10 @@ def measure_grad(dtype_name: str, batch: int, steps: int) -> float:
     dtype = jnp.dtype(dtype_name)
     terrain = _terrain(dtype)
     inputs = _inputs(dtype, steps)
-    pb = shard_if_divisible(_params_batch(dtype, batch), batch)
-    fwd, _ = _compile(_forward_fn(terrain), pb, inputs)
+    fwd_fn, pb = _split(_forward_fn(terrain), _params_batch(dtype, batch), batch)
+    fwd, _ = _compile(fwd_fn, pb, inputs)
     t_fwd = _time(fwd, pb, inputs, repeats=3)
-    grad, c = _compile(jax.grad(_loss_fn(terrain)), pb, inputs)
+    grad, c = _compile(jax.grad(_loss_fn(terrain, fwd_fn)), pb, inputs)
     t_grad = _time(grad, pb, inputs, repeats=3)
     _log(f"{dtype_name} gradient: {t_grad / t_fwd:.2f} x forward (compile {c:.1f} s)")
     return t_grad / t_fwd
@@ -254,6 +263,27 @@ def measure_closed_loop(dtype_name: str, batches, steps: int):
     return rates
 
 
+def measure_closed_loop_grad(dtype_name: str, batch: int, steps: int, rounds: int = 3):
+    """Wall time of the reverse-mode gradient (d loss / d gains, `closed_loop_bench_rollout(
+    grad=True)`) of the batch-mean closed-loop tracking loss over the forward loss: the
+    minimum of `rounds` alternating timings of each (the machine's load moves both)."""
+    controller = importlib.import_module("rover_jax.controller")
+    fwd, args = controller.closed_loop_bench_rollout(batch=batch, steps=steps, dtype=dtype_name)
+    grad, _ = controller.closed_loop_bench_rollout(batch=batch, steps=steps, dtype=dtype_name,
+                                                   grad=True)
+    t0 = time.perf_counter()
+    _block(fwd(*args))
+    _block(grad(*args))
+    c = time.perf_counter() - t0
+    t_fwd = t_grad = float("inf")
+    for _ in range(rounds):
+        t_fwd = min(t_fwd, _time(fwd, *args))
+        t_grad = min(t_grad, _time(grad, *args))
+    _log(f"{dtype_name} closed-loop gradient: {t_grad / t_fwd:.2f} x forward "
+         f"(compile {c:.1f} s)")
+    return t_grad / t_fwd
+
+
 def measure_identify():
     try:
         identify = importlib.import_module("identify")
@@ -322,6 +352,9 @@ def run(args) -> int:
         for d in dtypes:
             grad_by_dtype[d] = measure_grad(d, cfg["grad_batch"], cfg["grad_steps"])
         result["grad_over_forward"] = grad_by_dtype.get("float64", next(iter(grad_by_dtype.values())))
+        if closed:
+            result["closed_loop_grad_over_forward"] = {
+                d: measure_closed_loop_grad(d, cfg["grad_batch"], cfg["grad_steps"]) for d in closed}
     result["compile_s"] = compile_by_dtype.get("float64", next(iter(compile_by_dtype.values())))
     memory = measure_memory() if cfg["memory"] else None
     identify_s = measure_identify() if (not args.quick or args.identify) else None
@@ -358,6 +391,9 @@ def _print_table(result, compile_by_dtype, grad_by_dtype, memory, wall, cfg) -> 
     for d, g in grad_by_dtype.items():
         print(f"gradient / forward {d} (batch {cfg['grad_batch']}, {cfg['grad_steps']} steps): "
               f"{g:.2f}", file=out)
+    for d, g in result.get("closed_loop_grad_over_forward", {}).items():
+        print(f"closed-loop gradient / forward {d} (batch {cfg['grad_batch']}, "
+              f"{cfg['grad_steps']} steps, d loss / d gains): {g:.2f}", file=out)
     if memory is not None and memory.get("bytes") is not None:
         print(f"gradient peak memory ({memory['batch']} rovers, {memory['seconds']:g} s, "
               f"{memory['dtype']}, XLA memory analysis): {memory['bytes']} bytes = "

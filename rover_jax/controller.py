@@ -41,7 +41,7 @@ import jax.numpy as jnp
 
 from . import model
 from .actuators import ForceLoop
-from .devices import shard_if_divisible
+from .devices import per_device, shard_if_divisible
 from .model import State, StaticRef
 from .params import Params, paper_params
 from .rollout import initial_state, rollout, uniform_inputs
@@ -458,17 +458,25 @@ def closed_loop_bench_rollout(batch: int, steps: int, dtype=jnp.float32, grad: b
                        polynomial_move(jnp.zeros(3, dtype), jnp.stack([d, zero, 0.05 * d]),
                                        jnp.asarray(0.0, dtype), jnp.asarray(2.0, dtype), dtype))
 
-    trajs = shard_if_divisible(jax.vmap(one_traj)(dist), batch)
+    trajs = jax.vmap(one_traj)(dist)
     gains = paper_gains(dtype)
     config = ControllerConfig(T_max=jnp.asarray(DEFAULT_T_MAX, dtype),
                               friction_use=jnp.asarray(0.9, dtype),
                               split_damping=jnp.asarray(1.0, dtype))
     duration = steps * 1e-3
 
-    def loss(g, tr):
+    def losses(g, tr):
         one = lambda t: tracking_loss(closed_loop_rollout(params, g, flat, t, duration, 1e-3,
                                                           config=config, record=False, ref=ref))
-        return jnp.mean(jax.vmap(one)(tr))
+        return jax.vmap(one)(tr)
+
+    if len(jax.local_devices()) > 1 and batch % len(jax.local_devices()) == 0:
+        # Each device runs its slice of the rovers (see rover_jax.devices.per_device).
+        losses = per_device(losses, (False, True))
+        trajs = shard_if_divisible(trajs, batch)
+
+    def loss(g, tr):
+        return jnp.mean(losses(g, tr))
 
     fn = jax.jit(jax.value_and_grad(loss)) if grad else jax.jit(loss)
     return fn, (gains, trajs)

@@ -62,3 +62,23 @@ def shard_if_divisible(tree, batch: int):
     if n > 1 and batch % n == 0:
         return shard_batch(tree)
     return tree
+
+
+def per_device(fn, batched: tuple[bool, ...], devices=None):
+    """fn with each local device running it on its own slice of the batch (`jax.shard_map`
+    over a one-axis mesh): `batched` flags the arguments whose leading axis is the batch (the
+    others are replicated), and every output must carry the batch axis first. With a single
+    device, fn itself.
+
+    Why not just jit with sharded inputs: the rollouts' Newton loops stop when every lane of
+    the batch has converged, and under automatic partitioning that test is global, so the
+    devices meet at every iteration; measured on 2 CPU devices at batch 64, the closed-loop
+    forward pass became 5x slower than on one device. Under shard_map each device runs its
+    own loops on its own lanes (they stop when its lanes have converged, which changes no
+    result: a converged lane's iteration is the identity to the tolerance)."""
+    devices = jax.local_devices() if devices is None else devices
+    if len(devices) < 2:
+        return fn
+    specs = tuple(PartitionSpec("batch") if b else PartitionSpec() for b in batched)
+    return jax.shard_map(fn, mesh=batch_mesh(devices), in_specs=specs,
+                         out_specs=PartitionSpec("batch"), check_vma=False)

@@ -5,8 +5,10 @@ Every leaf of the three pytrees carries the batch axis, so the same compiled fun
 tuning's validation (one gain set broadcast), a sweep (many gain sets, one parameter set) and
 Monte Carlo (one gain set, many parameter sets). Sharding follows the jax.sharding recipe:
 a 1-D Mesh over all local devices named "batch", the inputs `device_put` with
-NamedSharding(mesh, P("batch")), and jit partitions the vmapped computation; the batch is
-padded to a multiple of the device count (padding repeats the first sample and is cut off).
+NamedSharding(mesh, P("batch")), and the vmapped rollout runs under `jax.shard_map`, each
+device on its own slice (plain jit partitioning would make the Newton loops' convergence
+test global, one cross-device meeting per iteration); the batch is padded to a multiple of
+the device count (padding repeats the first sample and is cut off).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import numpy as np
 from jax.sharding import Mesh
 
 from rover_jax import controller as C
-from rover_jax.devices import batch_mesh, shard_batch
+from rover_jax.devices import batch_mesh, per_device, shard_batch
 
 from . import rovers
 from .objective import ObjectiveConfig, rollout_metrics
@@ -73,9 +75,11 @@ def one_rollout(scenario: Scenario, cfg: ObjectiveConfig | None, gains: C.Gains,
 
 
 @functools.lru_cache(maxsize=None)
-def _batched(scenario: Scenario, cfg: ObjectiveConfig, keep_x: bool):
-    one = functools.partial(one_rollout, scenario, cfg, keep_x=keep_x)
-    return jax.jit(jax.vmap(one))
+def _batched(scenario: Scenario, cfg: ObjectiveConfig, keep_x: bool, sharded: bool = False):
+    """jit(vmap) of one rollout over (gains, params, terrain); sharded: each local device runs
+    its slice of the batch (`rover_jax.devices.per_device`)."""
+    one = jax.vmap(functools.partial(one_rollout, scenario, cfg, keep_x=keep_x))
+    return jax.jit(per_device(one, (True, True, True)) if sharded else one)
 
 
 def mesh(devices=None) -> Mesh:
@@ -114,5 +118,5 @@ def evaluate(scenario: Scenario, gains, params, terrain, *, cfg: ObjectiveConfig
         m = mesh(devices)
         padded = -(-n // len(devices)) * len(devices)
         args = shard(tuple(_pad(a, padded) for a in args), m)
-    out = _batched(scenario, cfg, keep_x)(*args)
+    out = _batched(scenario, cfg, keep_x, bool(sharded))(*args)
     return {k: np.asarray(v)[:n] for k, v in out.items()}
