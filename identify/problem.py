@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rover_jax import terrain as terrain_mod
+from rover_jax.devices import per_device
 from rover_jax.rollout import Inputs, rollout
 
 from .data import Segments
@@ -44,7 +45,7 @@ def _segment_outputs(theta, states, ref_values, base, terrains, inputs, u_sample
     ref = model.reference(params)
     law = model.default_law()
 
-    def one(terrain, inp, u_s, x0):
+    def one(params, ref, terrain, inp, u_s, x0):
         s0 = rover.state_from_vector(x0)
         first = model.measurements(params, ref, terrain, law, u_s[0], s0)
         if not rover.outputs_use_command:
@@ -63,7 +64,11 @@ def _segment_outputs(theta, states, ref_values, base, terrains, inputs, u_sample
         pred = jnp.stack([jnp.concatenate([first[c][None], rec[c]]) for c in channels], -1)
         return pred, rover.vector_from_state(end)
 
-    return jax.vmap(one)(terrains, inputs, u_sample, states)
+    segments = jax.vmap(one, in_axes=(None, None, 0, 0, 0, 0))
+    if len(jax.local_devices()) > 1 and states.shape[0] % len(jax.local_devices()) == 0:
+        # Each device rolls out its own segments (rover_jax.devices.per_device).
+        segments = per_device(segments, (False, False, True, True, True, True))
+    return segments(params, ref, terrains, inputs, u_sample, states)
 
 
 _STATIC = ("names", "channels", "substeps", "scheme", "rover")

@@ -14,10 +14,9 @@ import os
 import sys
 import traceback
 
-# Commands whose work is a batch of rollouts: they get one CPU device per core
-# (`rover_jax.devices`), asked for before JAX starts. Not identify: splitting its segments
-# over two devices made the example fit 1.6x slower (166 s against 106 s from cold).
-BATCH_COMMANDS = ("bench", "tune", "sweep", "montecarlo")
+# Commands whose work is a batch of rollouts (identify: its segments): they get one CPU
+# device per core (`rover_jax.devices`), asked for before JAX starts.
+BATCH_COMMANDS = ("bench", "identify", "tune", "sweep", "montecarlo")
 
 # Subcommand modules, in the order they appear in --help.
 SUBCOMMAND_MODULES = (

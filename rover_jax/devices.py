@@ -5,8 +5,8 @@ a long chain of small fused loops over the batch, and the thread pool only overl
 independent ones (about 1.5 cores busy on a 2-core machine). Exposing each core as its own
 CPU device (`--xla_force_host_platform_device_count`) and splitting the batch over them with
 `jax.sharding` runs one slice of the batch per core. It has to be set before JAX starts its
-backends, so the command line does it first thing for the batch commands (bench, tune,
-sweep, montecarlo). ROVER_JAX_CPU_DEVICES=N chooses the count (1 turns it off); an XLA_FLAGS that
+backends, so the command line does it first thing for the batch commands (bench, identify,
+tune, sweep, montecarlo). ROVER_JAX_CPU_DEVICES=N chooses the count (1 turns it off); an XLA_FLAGS that
 already sets the count wins. GPU runs are unaffected: the flag only concerns the host
 platform, and meshes are built over `jax.local_devices()` of the default backend.
 """
@@ -29,11 +29,21 @@ def cpu_core_count() -> int:
         return os.cpu_count() or 1
 
 
+def _backends_started() -> bool:
+    """True once JAX has created its backends (the flag would then be ignored, and only leak
+    into subprocesses through the environment)."""
+    try:
+        from jax._src import xla_bridge
+        return bool(xla_bridge.backends_are_initialized())
+    except (ImportError, AttributeError):  # pragma: no cover - other JAX versions
+        return False
+
+
 def expose_cpu_cores() -> int:
     """Ask XLA for one CPU device per core (see the module doc). Returns the count asked for
-    (1: nothing changed). Without effect once JAX has initialised its backends."""
+    (1: nothing changed). Does nothing once JAX has initialised its backends."""
     flags = os.environ.get("XLA_FLAGS", "")
-    if _FLAG in flags:
+    if _FLAG in flags or _backends_started():
         return 1
     wanted = os.environ.get("ROVER_JAX_CPU_DEVICES", "")
     n = int(wanted) if wanted.strip().isdigit() else cpu_core_count()

@@ -4,6 +4,8 @@ with float64."""
 
 from __future__ import annotations
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -127,3 +129,13 @@ def test_batch_commands_get_one_cpu_device_per_core_when_asked():
     # A device count the user already put in XLA_FLAGS wins.
     flags = {"ROVER_JAX_CPU_DEVICES": "3", "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
     assert _devices_in_subprocess(flags) == [1, 2, 2]
+
+
+def test_no_device_flag_once_jax_has_started(monkeypatch):
+    from rover_jax.devices import expose_cpu_cores
+
+    jax.devices()  # backends up (they are in any test process)
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    monkeypatch.setenv("ROVER_JAX_CPU_DEVICES", "3")
+    assert expose_cpu_cores() == 1
+    assert "XLA_FLAGS" not in os.environ  # nothing leaks into subprocesses
