@@ -3,12 +3,13 @@
 XLA's CPU backend runs one program on one device mostly on one thread: a batched rollout is
 a long chain of small fused loops over the batch, and the thread pool only overlaps
 independent ones (about 1.5 cores busy on a 2-core machine). Exposing each core as its own
-CPU device (`--xla_force_host_platform_device_count`) and splitting the batch over them with
-`jax.sharding` runs one slice of the batch per core. It has to be set before JAX starts its
-backends, so the command line does it first thing for the batch commands (bench, identify,
-tune, sweep, montecarlo). ROVER_JAX_CPU_DEVICES=N chooses the count (1 turns it off); an XLA_FLAGS that
-already sets the count wins. GPU runs are unaffected: the flag only concerns the host
-platform, and meshes are built over `jax.local_devices()` of the default backend.
+CPU device (`--xla_force_host_platform_device_count`) and running each device's slice of the
+batch under `jax.shard_map` (`per_device`) keeps one slice per core busy. The flag has to be
+set before JAX starts its backends, so the command line sets it first thing for the batch
+commands (bench, identify, tune, sweep, montecarlo). ROVER_JAX_CPU_DEVICES=N chooses the
+count (1 turns it off); an XLA_FLAGS that already sets the count wins. GPU runs are
+unaffected: the flag only concerns the host platform, and meshes are built over
+`jax.local_devices()` of the default backend.
 """
 
 from __future__ import annotations
@@ -84,8 +85,9 @@ def per_device(fn, batched: tuple[bool, ...], devices=None):
     the batch has converged, and under automatic partitioning that test is global, so the
     devices meet at every iteration; measured on 2 CPU devices at batch 64, the closed-loop
     forward pass became 5x slower than on one device. Under shard_map each device runs its
-    own loops on its own lanes (they stop when its lanes have converged, which changes no
-    result: a converged lane's iteration is the identity to the tolerance)."""
+    own loops on its own lanes. They stop when its own lanes have converged, so a lane may
+    get fewer extra iterations than on one device: results differ at the Newton tolerance's
+    level (the 10,000-sample Monte Carlo statistics agree to every printed digit)."""
     devices = jax.local_devices() if devices is None else devices
     if len(devices) < 2:
         return fn
