@@ -64,10 +64,9 @@ def _segment_outputs(theta, states, ref_values, base, terrains, inputs, u_sample
         pred = jnp.stack([jnp.concatenate([first[c][None], rec[c]]) for c in channels], -1)
         return pred, rover.vector_from_state(end)
 
-    segments = jax.vmap(one, in_axes=(None, None, 0, 0, 0, 0))
-    if len(jax.local_devices()) > 1 and states.shape[0] % len(jax.local_devices()) == 0:
-        # Each device rolls out its own segments (rover_jax.devices.per_device).
-        segments = per_device(segments, (False, False, True, True, True, True))
+    # Each device rolls out its own segments (rover_jax.devices.per_device).
+    segments = per_device(jax.vmap(one, in_axes=(None, None, 0, 0, 0, 0)),
+                          (False, False, True, True, True, True))
     return segments(params, ref, terrains, inputs, u_sample, states)
 
 

@@ -127,11 +127,9 @@ def _loss_fn(terrain, forward=None):
 
 
 def _split(forward, params_batch, batch: int):
-    """The batched forward rollout run per device on its slice of the rovers, when the local
-    devices divide the batch (`rover_jax.devices.per_device`); else as it is."""
-    if len(jax.devices()) > 1 and batch % len(jax.devices()) == 0:
-        return per_device(forward, (True, False)), shard_if_divisible(params_batch, batch)
-    return forward, params_batch
+    """The batched forward rollout run per device on its slice of the rovers
+    (`rover_jax.devices.per_device`), and the rovers placed that way."""
+    return per_device(forward, (True, False)), shard_if_divisible(params_batch, batch)
 
 
 def _block(x):

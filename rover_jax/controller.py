@@ -470,10 +470,9 @@ def closed_loop_bench_rollout(batch: int, steps: int, dtype=jnp.float32, grad: b
                                                           config=config, record=False, ref=ref))
         return jax.vmap(one)(tr)
 
-    if len(jax.local_devices()) > 1 and batch % len(jax.local_devices()) == 0:
-        # Each device runs its slice of the rovers (see rover_jax.devices.per_device).
-        losses = per_device(losses, (False, True))
-        trajs = shard_if_divisible(trajs, batch)
+    # Each device runs its slice of the rovers (see rover_jax.devices.per_device).
+    losses = per_device(losses, (False, True))
+    trajs = shard_if_divisible(trajs, batch)
 
     def loss(g, tr):
         return jnp.mean(losses(g, tr))

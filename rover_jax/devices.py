@@ -79,7 +79,7 @@ def per_device(fn, batched: tuple[bool, ...], devices=None):
     """fn with each local device running it on its own slice of the batch (`jax.shard_map`
     over a one-axis mesh): `batched` flags the arguments whose leading axis is the batch (the
     others are replicated), and every output must carry the batch axis first. With a single
-    device, fn itself.
+    device, or a batch the devices do not divide (seen at call time), fn itself.
 
     Why not just jit with sharded inputs: the rollouts' Newton loops stop when every lane of
     the batch has converged, and under automatic partitioning that test is global, so the
@@ -92,5 +92,12 @@ def per_device(fn, batched: tuple[bool, ...], devices=None):
     if len(devices) < 2:
         return fn
     specs = tuple(PartitionSpec("batch") if b else PartitionSpec() for b in batched)
-    return jax.shard_map(fn, mesh=batch_mesh(devices), in_specs=specs,
-                         out_specs=PartitionSpec("batch"), check_vma=False)
+    split = jax.shard_map(fn, mesh=batch_mesh(devices), in_specs=specs,
+                          out_specs=PartitionSpec("batch"), check_vma=False)
+    first = batched.index(True)
+
+    def call(*args):
+        batch = jax.tree_util.tree_leaves(args[first])[0].shape[0]
+        return (split if batch % len(devices) == 0 else fn)(*args)
+
+    return call

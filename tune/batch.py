@@ -19,7 +19,6 @@ import os
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh
 
 from rover_jax import controller as C
 from rover_jax.devices import batch_mesh, per_device, shard_batch
@@ -82,15 +81,6 @@ def _batched(scenario: Scenario, cfg: ObjectiveConfig, keep_x: bool, sharded: bo
     return jax.jit(per_device(one, (True, True, True)) if sharded else one)
 
 
-def mesh(devices=None) -> Mesh:
-    return batch_mesh(devices)
-
-
-def shard(tree, mesh_: Mesh):
-    """device_put every leaf with its leading (batch) axis split over the mesh."""
-    return shard_batch(tree, mesh_)
-
-
 def _pad(tree, n_to: int):
     n = batch_size(tree)
     if n == n_to:
@@ -115,8 +105,7 @@ def evaluate(scenario: Scenario, gains, params, terrain, *, cfg: ObjectiveConfig
     devices = jax.local_devices()
     sharded = len(devices) > 1 if sharded is None else sharded
     if sharded:
-        m = mesh(devices)
         padded = -(-n // len(devices)) * len(devices)
-        args = shard(tuple(_pad(a, padded) for a in args), m)
+        args = shard_batch(tuple(_pad(a, padded) for a in args), batch_mesh(devices))
     out = _batched(scenario, cfg, keep_x, bool(sharded))(*args)
     return {k: np.asarray(v)[:n] for k, v in out.items()}
