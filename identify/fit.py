@@ -324,9 +324,10 @@ def _huber(rj, res, k):
         return np.where(big, np.sign(r) * s, r), np.where(big, k / s, 1.0)
 
     def f(x):
-        r, J = rj(x)
+        r, J = rj(x)  # a fresh J: scaled in place
         p, d = phi(r)
-        return p, J * d[:, None]
+        J *= d[:, None]
+        return p, J
 
     return f, lambda x: phi(res(x))[0]
 

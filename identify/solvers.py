@@ -31,6 +31,13 @@ class SolveResult:
     residual: np.ndarray | None = None
 
 
+def _restrict(r, J, rows, free):
+    """The rows and free columns of (r, J), J copied once (it is tens of MB on a long log)."""
+    if rows is None:
+        return r, J[:, free]
+    return r[rows], J[np.ix_(rows, free)]
+
+
 def levenberg_marquardt(residual_and_jacobian: Callable, residual: Callable, x0: np.ndarray,
                         free: np.ndarray, rows: np.ndarray | None = None, max_iter: int = 50,
                         ftol: float = 1e-6, xtol: float = 1e-9, progress: Callable | None = None
@@ -44,10 +51,10 @@ def levenberg_marquardt(residual_and_jacobian: Callable, residual: Callable, x0:
     """
     x = np.array(x0, dtype=float)
     free = np.asarray(free)
-    sel = slice(None) if rows is None else np.asarray(rows)
+    rows = None if rows is None else np.asarray(rows)
+    sel = slice(None) if rows is None else rows
     start = time.perf_counter()
-    r, J = residual_and_jacobian(x)
-    r, J = r[sel], J[sel][:, free]
+    r, J = _restrict(*residual_and_jacobian(x), rows, free)
     cost = 0.5 * float(r @ r)
     lam, nu = 1e-3, 2.0
     history = [(0, cost, time.perf_counter() - start)]
@@ -98,8 +105,7 @@ def levenberg_marquardt(residual_and_jacobian: Callable, residual: Callable, x0:
                 break
         x_prev_cost = cost
         x = x_new
-        r, J = residual_and_jacobian(x)
-        r, J = r[sel], J[sel][:, free]
+        r, J = _restrict(*residual_and_jacobian(x), rows, free)
         cost = 0.5 * float(r @ r)
         if stalled:
             break  # at the last, slightly better point
