@@ -30,7 +30,7 @@ from rover_jax.params import ParameterError
 
 from . import rovers as rovers_mod
 from .data import build_segments, check_logs, terrain_for_log
-from .problem import Problem
+from .problem import Problem, StatesOnly
 from .rovers import RoverID
 from .solvers import SolveResult, levenberg_marquardt, optax_then_lbfgs
 from .uncertainty import Uncertainty, gauss_newton_uncertainty
@@ -210,8 +210,6 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     cont_seg = np.repeat(problem.valid_next, N)
     train_rows = np.concatenate([np.nonzero(~validation[seg_of_row])[0],
                                  n_data + np.nonzero(~validation[cont_seg])[0]])
-    val_rows = np.concatenate([np.nonzero(validation[seg_of_row])[0],
-                               n_data + np.nonzero(validation[cont_seg])[0]])
     state_cols = P + np.arange(N * S).reshape(S, N)
     free_train = np.concatenate([np.arange(P), state_cols[~validation].ravel()])
 
@@ -261,15 +259,13 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
         rms_seg = segment_rms(x_start)
         bad = np.nonzero((rms_seg > _RESTART_RMS) & ~validation)[0]
         if bad.size:
-            cols = state_cols[bad].ravel()
             x_try = x_start.copy()
-            x_try[cols] = seg.state_guess[bad].ravel()
-            out = levenberg_marquardt(rj, res, x_try, cols, train_rows,
-                                      max_iter=_RESTART_ITERATIONS)
+            x_try[state_cols[bad].ravel()] = seg.state_guess[bad].ravel()
+            out, x_new = _fit_states(problem, x_try, bad, _RESTART_ITERATIONS)
             iterations += out.iterations
-            rms_new = segment_rms(out.x)
+            rms_new = segment_rms(x_new)
             for s in bad[rms_new[bad] < rms_seg[bad]]:
-                x_start[state_cols[s]] = out.x[state_cols[s]]
+                x_start[state_cols[s]] = x_new[state_cols[s]]
                 restarted.append((int(s), float(rms_seg[s]), float(rms_new[s])))
     result = solve(x_start, free_train, train_rows, max_iter)
     iterations += result.iterations
@@ -294,8 +290,7 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     validation_rms = {}
     if validation.any():
         free_val = state_cols[validation].ravel()
-        vres = levenberg_marquardt(rj, res, x, free_val, val_rows, max_iter=15)
-        x_val = vres.x
+        _, x_val = _fit_states(problem, x, np.nonzero(validation)[0], 15)
         pred_val, _ = problem.predictions(x_val[:P], x_val[P:].reshape(S, N))
         m = seg.mask & validation[:, None, None]
         validation_rms = _rms(pred_val, seg.y, m, channels)
@@ -309,6 +304,16 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
                      seconds=time.perf_counter() - t_start, history=history, problem=problem,
                      x=x, train_rows=train_rows, validation_segments=np.nonzero(validation)[0],
                      method=method, restarted=restarted)
+
+
+def _fit_states(problem: Problem, x: np.ndarray, segments: np.ndarray, max_iter: int):
+    """Levenberg-Marquardt on the initial states of `segments` alone, everything else held
+    (`StatesOnly`: slot rollouts and forward differences instead of full Jacobians). Returns
+    the solve and the full unknown vector at its end."""
+    sub = StatesOnly(problem, x, segments)
+    out = levenberg_marquardt(sub.residual_and_jacobian, sub.residual, sub.x0,
+                              np.arange(sub.x0.size), max_iter=max_iter)
+    return out, sub.full(out.x)
 
 
 def _huber(rj, res, k):

@@ -15,6 +15,7 @@ rollouts give the whole (P + N S)-column Jacobian.
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 
 import jax
@@ -71,8 +72,7 @@ def _segment_outputs(theta, states, ref_values, base, terrains, inputs, u_sample
 
 
 _STATIC = ("names", "channels", "substeps", "scheme", "rover")
-# Module-level jits, so every Problem of the same shapes (a refit, a bootstrap, a test)
-# reuses one compiled program.
+# Compiled through `_programs` below, which keeps them for every Problem of the same shapes.
 _outputs_jit = jax.jit(_segment_outputs, static_argnames=_STATIC)
 
 
@@ -87,6 +87,30 @@ def _tangents_jit(theta, states, ref_values, base, terrains, inputs, u_sample, n
                                         names, channels, substeps, scheme, rover)
     primal, tangents = jax.vmap(lambda a, b: jax.jvp(f, (theta, states), (a, b)))(d_theta, d_states)
     return jax.tree_util.tree_map(lambda a: a[0], primal), tangents
+
+
+_COMPILED: dict = {}
+
+
+def _programs(args, static):
+    """The compiled (outputs, tangents) programs for arguments of these shapes, kept for every
+    later Problem of the same shapes (a refit, a bootstrap, a test).
+
+    Each is compiled in a thread as soon as it is lowered, the Jacobian's (the longer) first:
+    XLA's CPU compiler keeps about 1.5 of this machine's 2 cores busy on one program, and the
+    two together finish 1.3x sooner than one after the other (26 s against 34 s for the
+    example log's), the second one's tracing overlapping the first one's compilation."""
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    key = (tuple(static.items()), tree,
+           tuple((np.shape(a), a.dtype if hasattr(a, "dtype") else np.asarray(a).dtype)
+                 for a in leaves),
+           bool(jax.config.jax_enable_x64), jax.device_count())
+    if key not in _COMPILED:
+        with concurrent.futures.ThreadPoolExecutor(2) as pool:
+            tangents = pool.submit(_tangents_jit.lower(*args, **static).compile)
+            outputs = pool.submit(_outputs_jit.lower(*args, **static).compile)
+            _COMPILED[key] = (outputs.result(), tangents.result())
+    return _COMPILED[key]
 
 
 class Problem:
@@ -125,7 +149,8 @@ class Problem:
                 self.base, self._terrains, self._inputs, self._u_sample)
 
     def _outputs(self, theta, states):
-        return _outputs_jit(*self._args(theta, states), **self._static)
+        args = self._args(theta, states)
+        return _programs(args, self._static)[0](*args)
 
     @staticmethod
     def _point(theta, states):
@@ -137,7 +162,8 @@ class Problem:
         # only the assembly depends on the weights that change between them.
         key = self._point(theta, states)
         if self._last_jvps is None or self._last_jvps[0] != key:
-            out = _tangents_jit(*self._args(theta, states), **self._static)
+            args = self._args(theta, states)
+            out = _programs(args, self._static)[1](*args)
             self._last_jvps = (key, jax.tree_util.tree_map(np.asarray, out))
         return self._last_jvps[1]
 
@@ -222,3 +248,103 @@ class Problem:
 
     def data_rows(self) -> int:
         return self.S * self.seg.mask[0].size
+
+
+class StatesOnly:
+    """The fit of some segments' initial states with everything else held (a restart of badly
+    fitting segments, the validation refit), evaluated cheaply.
+
+    Its residual is those segments' data rows and the continuity rows that involve them; the
+    other rows do not move. Every evaluation is one call of the compiled outputs program with
+    its S slots filled by the segments to evaluate (slot k rolls out segment slots[k] from
+    its own start state), so a forward-difference Jacobian of B segments takes B (N + 1)
+    slot rollouts, ceil(B (N + 1) / S) calls, instead of a full Jacobian evaluation of every
+    segment with P + N tangents (10x the cost of a call). The forward differences only steer
+    this states-only solve; the reported fit and its covariance use the exact Jacobian.
+    """
+
+    def __init__(self, problem: "Problem", x: np.ndarray, segments: np.ndarray):
+        self.pb = problem
+        self.segs = np.asarray(segments)
+        P, S, N = problem.P, problem.S, problem.N
+        self.theta = np.asarray(x[:P], dtype=float)
+        self.states = np.asarray(x[P:], dtype=float).reshape(S, N).copy()
+        self.x_full = np.asarray(x, dtype=float)
+        _, self.end = problem.predictions(self.theta, self.states)
+        mine = np.isin(problem.valid_next, self.segs) | np.isin(problem.next_index, self.segs)
+        self.links = np.nonzero(mine)[0]  # continuity links that involve these segments
+        self.w = problem._weights()[self.segs]
+        self.y = problem.seg.y[self.segs]
+
+    @property
+    def x0(self) -> np.ndarray:
+        return self.states[self.segs].ravel()
+
+    def full(self, xr) -> np.ndarray:
+        """The full unknown vector with these segments' states set to xr."""
+        x = self.x_full.copy()
+        P, N = self.pb.P, self.pb.N
+        for b, s in enumerate(self.segs):
+            x[P + N * s:P + N * (s + 1)] = xr[N * b:N * (b + 1)]
+        return x
+
+    def _rollouts(self, slots, starts):
+        """Outputs and end states of segments `slots` from `starts`, S slots per call."""
+        pb, S = self.pb, self.pb.S
+        preds, ends = [], []
+        for k in range(0, len(slots), S):
+            idx = np.asarray(slots[k:k + S])
+            n = len(idx)
+            fill = np.concatenate([idx, np.full(S - n, idx[0])])
+            st = np.concatenate([starts[k:k + S], np.repeat(starts[k:k + 1], S - n, 0)])
+            args = (jnp.asarray(self.theta), jnp.asarray(st), jnp.asarray(pb.ref_values),
+                    pb.base, jax.tree_util.tree_map(lambda a: a[fill], pb._terrains),
+                    jax.tree_util.tree_map(lambda a: a[fill], pb._inputs),
+                    pb._u_sample[fill])
+            pred, end = _programs(args, pb._static)[0](*args)
+            preds.append(np.asarray(pred)[:n])
+            ends.append(np.asarray(end)[:n])
+        return np.concatenate(preds), np.concatenate(ends)
+
+    def _assemble(self, xr, pred, end_mine):
+        pb, N = self.pb, self.pb.N
+        states = self.states.copy()
+        states[self.segs] = xr.reshape(-1, N)
+        end = self.end.copy()
+        end[self.segs] = end_mine
+        data = ((pred - self.y) * self.w).ravel()
+        j, nxt = pb.valid_next[self.links], pb.next_index[self.links]
+        cont = ((states[nxt] - end[j]) / pb.continuity_scale * pb.continuity_weight).ravel()
+        return np.concatenate([data, cont])
+
+    def residual(self, xr) -> np.ndarray:
+        xr = np.asarray(xr, dtype=float)
+        pred, end = self._rollouts(self.segs, xr.reshape(-1, self.pb.N))
+        return self._assemble(xr, pred, end)
+
+    def residual_and_jacobian(self, xr):
+        xr = np.asarray(xr, dtype=float)
+        N, B = self.pb.N, len(self.segs)
+        base = xr.reshape(B, N)
+        # Steps of 1e-7 of each component, or of 100 continuity scales near zero (smaller ones
+        # drown in the rollouts' round-off: a 2e-12 m step in z gave 1e-4 relative errors).
+        h = 1e-7 * np.maximum(np.abs(base), 100.0 * self.pb.continuity_scale)
+        starts = [base]
+        for i in range(N):
+            s = base.copy()
+            s[:, i] += h[:, i]
+            starts.append(s)
+        slots = np.tile(self.segs, N + 1)
+        pred, end = self._rollouts(slots, np.concatenate(starts))
+        pred, end = pred.reshape((N + 1, B) + pred.shape[1:]), end.reshape(N + 1, B, N)
+        r = self._assemble(xr, pred[0], end[0])
+        J = np.zeros((r.size, B * N))
+        for b in range(B):
+            for i in range(N):
+                # Only segment b's rows see its state i: the others keep their base outputs.
+                p, e = pred[0].copy(), end[0].copy()
+                p[b], e[b] = pred[i + 1, b], end[i + 1, b]
+                xp = xr.copy()
+                xp[N * b + i] += h[b, i]
+                J[:, N * b + i] = (self._assemble(xp, p, e) - r) / h[b, i]
+        return r, J
