@@ -86,15 +86,25 @@ class _Stopped(Exception):
         self.x = x
 
 
-def _problem_of(rj):
-    """The `Problem` behind fit_logs' residual-and-Jacobian closure."""
-    for cell in getattr(rj, "__closure__", None) or ():
+def _problem_of(fn, depth: int = 3):
+    """(the `Problem` behind one of fit_logs' residual-and-Jacobian functions, whether it is a
+    states-only sub-problem): found through the closures (the Huber wrapper closes over the
+    plain function) or, for `identify.problem.StatesOnly`, through the bound method."""
+    owner = getattr(fn, "__self__", None)
+    if owner is not None and hasattr(owner, "pb"):
+        return owner.pb, True
+    for cell in getattr(fn, "__closure__", None) or ():
         try:
             obj = cell.cell_contents
         except ValueError:
             continue
         if hasattr(obj, "residual") and hasattr(obj, "residual_and_jacobian") and hasattr(obj, "P"):
-            return obj
+            return obj, False
+        if callable(obj) and depth > 0:
+            try:
+                return _problem_of(obj, depth - 1)
+            except RuntimeError:
+                continue
     raise RuntimeError("identify.baseline: cannot find the Problem behind fit_logs' "
                        "residual function (fit.py changed?)")
 
@@ -142,13 +152,15 @@ class _ScipySolver:
         from scipy.optimize import least_squares
 
         self.calls += 1
-        problem = self.problem = _problem_of(rj)
-        P, S = problem.P, problem.S
+        # A states-only sub-problem (segment restarts, the validation refit) has its own
+        # few unknowns and rows: SciPy solves it with dense differences, as a user would.
+        problem, states_only = _problem_of(rj)
+        self.problem = problem
         x_full = np.array(x0, dtype=float)
         free = np.asarray(free)
-        n_rows = problem.data_rows() + len(problem.valid_next) * (len(x_full) - P) // S
-        rows = np.arange(n_rows) if rows is None else np.asarray(rows)
-        self.last_x = x_full.copy()
+        rows = np.arange(len(residual(x_full))) if rows is None else np.asarray(rows)
+        if not states_only:  # last_x is the full unknown vector of the last full solve
+            self.last_x = x_full.copy()
         if time.perf_counter() > self.deadline:
             raise _Stopped(self.last_x)
 
@@ -158,16 +170,17 @@ class _ScipySolver:
             x = x_full.copy()
             x[free] = z
             self.evals += 1
-            r = problem.residual(x[:P], x[P:].reshape(S, -1))[rows]
+            r = residual(x)[rows]  # fit_logs' own: Huber-weighted in its robust stages
             return np.where(np.isfinite(r), r, 1e10)  # a diverged trial point: a huge cost
 
         self._stage_nit = 0
 
         def callback(intermediate_result):
             self._stage_nit = int(intermediate_result.nit)
-            x = x_full.copy()
-            x[free] = intermediate_result.x
-            self.last_x = x
+            if not states_only:
+                x = x_full.copy()
+                x[free] = intermediate_result.x
+                self.last_x = x
             if self.progress is not None:
                 self.progress(self.nit + int(intermediate_result.nit),
                               float(intermediate_result.cost))
@@ -179,7 +192,7 @@ class _ScipySolver:
         kw = dict(jac="2-point", method="trf", x_scale="jac", max_nfev=max_nfev,
                   callback=callback, **self.tols)
         kw.update(self.extra)
-        if self.jac == "sparse":
+        if self.jac == "sparse" and not states_only:
             kw["jac_sparsity"] = jacobian_sparsity(problem, rows, free)
         try:
             out = least_squares(fun, x_full[free], **kw)
@@ -187,7 +200,8 @@ class _ScipySolver:
             raise _Stopped(self.last_x) from None
         x = x_full.copy()
         x[free] = out.x
-        self.last_x = x
+        if not states_only:
+            self.last_x = x
         nit = self._stage_nit
         self.nit += nit
         self.njev += int(out.njev or 0)
