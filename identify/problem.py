@@ -47,22 +47,19 @@ def _segment_outputs(theta, states, ref_values, base, terrains, inputs, u_sample
     law = model.default_law()
 
     def one(params, ref, terrain, inp, u_s, x0):
-        s0 = rover.state_from_vector(x0)
-        first = model.measurements(params, ref, terrain, law, u_s[0], s0)
-        if not rover.outputs_use_command:
-            # Measured under the command held just before each sample, which these outputs
-            # do not depend on: recorded inside the rollout, no states stored.
-            end, _, rec = rollout(params, terrain, s0, inp, law=law, substeps=substeps,
-                                  scheme=scheme, ref=ref, rover=model)
-        else:
-            # Each sample measured under its own log row's command (the one held from that
-            # sample on), as the simulator writes a row: the four-wheel tyre forces depend on
-            # the steering angle at that instant, not on the one held just before.
-            end, _, ends = rollout(params, terrain, s0, inp, law=law, substeps=substeps,
-                                   scheme=scheme, record=_keep_state, ref=ref, rover=model)
-            rec = jax.vmap(lambda s, u: model.measurements(params, ref, terrain, law, u, s))(
-                ends, u_s[1:])
-        pred = jnp.stack([jnp.concatenate([first[c][None], rec[c]]) for c in channels], -1)
+        # The state at every sample is kept and measured afterwards, the first one with the
+        # others: the measurements are traced once (recorded inside the rollout as well, they
+        # were 30% of the Jacobian's program). Each sample is measured under its own log
+        # row's command (the one held from that sample on), as the simulator writes a row:
+        # the four-wheel tyre forces depend on the steering angle at that instant.
+        end, _, ends = rollout(params, terrain, rover.state_from_vector(x0), inp, law=law,
+                               substeps=substeps, scheme=scheme, record=_keep_state, ref=ref,
+                               rover=model)
+        states = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]),
+                                        rover.state_from_vector(x0), ends)
+        rec = jax.vmap(lambda s, u: model.measurements(params, ref, terrain, law, u, s))(
+            states, u_s)
+        pred = jnp.stack([rec[c] for c in channels], -1)
         return pred, rover.vector_from_state(end)
 
     # Each device rolls out its own segments (rover_jax.devices.per_device).

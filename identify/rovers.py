@@ -58,9 +58,6 @@ class RoverID:
     outputs: tuple[str, ...]
     default_fit: tuple[str, ...]
     required_inputs: Callable  # log meta -> the input columns a log must have
-    # Whether a measured output depends on the held command (four-wheel: the tyre forces on
-    # the steering angle), so each sample must be measured under its own row's command.
-    outputs_use_command: bool = False
 
 
 # Segment starts slower than this [m/s] are guessed at rest (see the guesses below).
@@ -219,7 +216,6 @@ FOUR_WHEEL = RoverID(
     continuity_scale=np.array([1e-3, 1e-3, 1e-4, 1e-3, 1e-3, 1e-3, 1e-2, 1e-2, 1e-2, 1e-2]),
     guess_states=_fw_guess, inputs=fw_mod.INPUTS, outputs=fw_mod.OUTPUTS,
     default_fit=("C_x", "C_y", "mu"), required_inputs=lambda meta: fw_mod.INPUTS,
-    outputs_use_command=True,
 )
 
 ROVERS = {"planar": PLANAR, "four-wheel": FOUR_WHEEL, "four_wheel": FOUR_WHEEL}

@@ -28,20 +28,31 @@ def _potential(params: Params, x):
     return V
 
 
+def _newton_step(params: Params, x):
+    """x - H^-1 dV/dx for the 2 x 2 Hessian H of V in (z_c, a), solved in closed form."""
+    g = jax.grad(_potential, argnums=1)(params, x)
+    H = jax.hessian(_potential, argnums=1)(params, x)
+    det = H[0, 0] * H[1, 1] - H[0, 1] * H[1, 0]
+    return x - jnp.stack([H[1, 1] * g[0] - H[0, 1] * g[1],
+                          H[0, 0] * g[1] - H[1, 0] * g[0]]) / det
+
+
 @jax.jit
 def static_equilibrium(params: Params) -> StaticRef:
     """z_s, theta0 and the arm holding torque of the static rover on flat ground.
 
     Newton on dV = 0 from the unloaded level chassis; V is nearly quadratic, so it converges
-    in a few iterations. Differentiable in every parameter (unrolled fixed iterations);
-    jitted, since op-by-op its twelve Hessians take seconds.
+    in a few iterations. The iterations run in a loop on stop-gradient parameters, and one
+    differentiable Newton step from the converged point carries the exact first derivatives
+    in every parameter (implicit function theorem: dV = 0 there), as for the wheel-spin
+    solve. Traced once instead of twelve times: unrolled, the Hessians of this solve were
+    half of the identification Jacobian's program.
     """
-    grad = jax.grad(_potential, argnums=1)
-    hess = jax.hessian(_potential, argnums=1)
-    z0 = 0.5 * (params.R_F + params.l_nF + params.R_R + params.l_nR)
+    fixed = jax.lax.stop_gradient(params)
+    z0 = unloaded_height(fixed)
     x = jnp.stack([z0, jnp.zeros_like(z0)])
-    for _ in range(_NEWTON_ITERATIONS):
-        x = x - jnp.linalg.solve(hess(params, x), grad(params, x))
+    x = jax.lax.fori_loop(0, _NEWTON_ITERATIONS, lambda k, x: _newton_step(fixed, x), x)
+    x = _newton_step(params, jax.lax.stop_gradient(x))
     z_s, theta0 = x[0], x[1]
     tau_hold = params.m_arm * params.g * 0.5 * params.L * jnp.cos(theta0 + params.psi0)
     return StaticRef(z_s=z_s, theta0=theta0, tau_hold=tau_hold)
