@@ -30,6 +30,7 @@ from rover_jax.params import ParameterError
 
 from . import rovers as rovers_mod
 from .data import build_segments, check_logs, terrain_for_log
+from .jacobian import SegmentJacobian
 from .problem import Problem, StatesOnly
 from .rovers import RoverID
 from .solvers import SolveResult, levenberg_marquardt, optax_then_lbfgs
@@ -214,7 +215,7 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     free_train = np.concatenate([np.arange(P), state_cols[~validation].ravel()])
 
     def rj(x):
-        return problem.residual_and_jacobian(x[:P], x[P:].reshape(S, N))
+        return problem.residual_and_blocks(x[:P], x[P:].reshape(S, N))
 
     def res(x):
         return problem.residual(x[:P], x[P:].reshape(S, N))
@@ -232,7 +233,7 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
             loss = problem.loss_function(rows)
             out = optax_then_lbfgs(loss, x_init, free, progress=progress)
             r, J = rj(out.x)
-            out.residual, out.jacobian = r[rows], J[rows][:, free]
+            out.residual, out.jacobian = r[rows], J.restrict(rows, free)
             return out
         raise ParameterError(f"unknown method '{method}' (known: lm, lbfgs)")
 
@@ -331,7 +332,10 @@ def _huber(rj, res, k):
     def f(x):
         r, J = rj(x)  # a fresh J: scaled in place
         p, d = phi(r)
-        J *= d[:, None]
+        if isinstance(J, SegmentJacobian):
+            J.scale_rows(d)
+        else:
+            J *= d[:, None]
         return p, J
 
     return f, lambda x: phi(res(x))[0]

@@ -27,6 +27,7 @@ from rover_jax.devices import per_device
 from rover_jax.rollout import Inputs, rollout
 
 from .data import Segments
+from .jacobian import SegmentJacobian
 from .rovers import RoverID
 
 
@@ -193,32 +194,30 @@ class Problem:
                 * self.continuity_weight).ravel()
         return np.concatenate([data, cont])
 
-    def residual_and_jacobian(self, theta, states):
-        """Residual vector r and dense Jacobian dr/d(theta, states) (states flattened S x N)."""
+    def residual_and_blocks(self, theta, states):
+        """Residual vector r and the Jacobian dr/d(theta, states) (states flattened S x N) in
+        block form (identify/jacobian.py)."""
         states = np.asarray(states)
         (pred, end), (dpred, dend) = self._jvps(jnp.asarray(theta), jnp.asarray(states))
         pred, end, dpred, dend = map(np.asarray, (pred, end, dpred, dend))
         r = self._assemble_residual(pred, end, states)
         P, S, N = self.P, self.S, self.N
-        w = self._weights()
-        rows_per_seg = w[0].size
-        n_data = S * rows_per_seg
-        n_cont = len(self.valid_next) * N
-        J = np.zeros((n_data + n_cont, P + N * S))
-        # Data rows: parameters, then each segment's own state block.
-        Jd = dpred * w[None]  # (P + N, S, L + 1, C)
-        J[:n_data, :P] = Jd[:P].reshape(P, -1).T
-        block = Jd[P:].reshape(N, S, rows_per_seg)  # (N, S, rows)
-        for j in range(S):
-            J[j * rows_per_seg:(j + 1) * rows_per_seg, P + N * j:P + N * (j + 1)] = block[:, j].T
+        Jd = (dpred * self._weights()[None]).reshape(P + N, S, -1)  # (P + N, S, rows)
         # Continuity rows: (states[next] - end[j]) / scale.
         scale = self.continuity_scale / self.continuity_weight
-        for k, (j, nxt) in enumerate(zip(self.valid_next, self.next_index)):
-            rows = slice(n_data + N * k, n_data + N * (k + 1))
-            J[rows, :P] = -dend[:P, j, :].T / scale[:, None]
-            J[rows, P + N * j:P + N * (j + 1)] = -dend[P:, j, :].T / scale[:, None]
-            J[rows, P + N * nxt:P + N * (nxt + 1)] += np.diag(1.0 / scale)
+        de = -dend[:, self.valid_next, :].transpose(1, 2, 0) / scale[None, :, None]  # (K, N, P + N)
+        K = len(self.valid_next)
+        J = SegmentJacobian(np.ascontiguousarray(Jd[:P].transpose(1, 2, 0)),
+                            np.ascontiguousarray(Jd[P:].transpose(1, 2, 0)),
+                            np.ascontiguousarray(de[..., :P]), np.ascontiguousarray(de[..., P:]),
+                            np.broadcast_to(1.0 / scale, (K, N)).copy(),
+                            self.valid_next, self.next_index)
         return r, J
+
+    def residual_and_jacobian(self, theta, states):
+        """Residual vector r and dense Jacobian dr/d(theta, states) (states flattened S x N)."""
+        r, J = self.residual_and_blocks(theta, states)
+        return r, J.dense()
 
     def residual_jax(self, x):
         """The full residual vector as a JAX function of x = (theta, states.ravel())."""

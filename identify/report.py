@@ -89,10 +89,19 @@ def figures(result: FitResult, out_dir: str) -> list[str]:
                                  squeeze=False)
         for k, c in enumerate(channels):
             ax = axes[k // cols, k % cols]
-            for j in np.nonzero(first)[0]:
-                m = seg.mask[j, :, k]
-                tt, yy, pp = t_samples[j][m], seg.y[j, m, k], pred[j, m, k]
-                colour = "tab:orange" if j in validation else "tab:blue"
+            # One line per colour, the segments separated by NaN breaks (a line per segment
+            # made the figures take 3 s on the example log).
+            for held, colour in ((False, "tab:blue"), (True, "tab:orange")):
+                tt, yy, pp = [], [], []
+                for j in np.nonzero(first)[0]:
+                    if (j in validation) == held:
+                        m = seg.mask[j, :, k]
+                        tt += [t_samples[j][m], [np.nan]]
+                        yy += [seg.y[j, m, k], [np.nan]]
+                        pp += [pred[j, m, k], [np.nan]]
+                if not tt:
+                    continue
+                tt, yy, pp = map(np.concatenate, (tt, yy, pp))
                 if kind == "channels":
                     ax.plot(tt, yy, ".", ms=1.5, color="0.6")
                     ax.plot(tt, pp, "-", lw=1.0, color=colour)
@@ -105,7 +114,10 @@ def figures(result: FitResult, out_dir: str) -> list[str]:
         title = ("measured (grey) and fitted (blue: training, orange: held out)"
                  if kind == "channels" else "residuals, measured - fitted (orange: held out)")
         fig.suptitle(f"{title}; segments start from fitted states", fontsize=10)
-        fig.tight_layout()
+        # Fixed margins: tight_layout measured every tick label of the 16 axes (1.3 s).
+        inch = 1.0 / fig.get_figheight()
+        fig.subplots_adjust(left=0.07, right=0.985, bottom=0.55 * inch, top=1 - 0.6 * inch,
+                            hspace=0.12, wspace=0.16)
         path = os.path.join(out_dir, f"fit_{kind}.png")
         tmp = path + ".tmp.png"
         fig.savefig(tmp, dpi=90)

@@ -16,6 +16,8 @@ import os
 
 import numpy as np
 
+from .jacobian import SegmentJacobian, gram, rmatvec
+
 _DEBUG = bool(os.environ.get("ROVER_JAX_LM_DEBUG"))
 
 
@@ -32,7 +34,10 @@ class SolveResult:
 
 
 def _restrict(r, J, rows, free):
-    """The rows and free columns of (r, J), J copied once (it is tens of MB on a long log)."""
+    """The rows and free columns of (r, J): a dense J copied once, a block J (identify/
+    jacobian.py) not at all."""
+    if isinstance(J, SegmentJacobian):
+        return (r if rows is None else r[rows]), J.restrict(rows, free)
     if rows is None:
         return r, J[:, free]
     return r[rows], J[np.ix_(rows, free)]
@@ -44,8 +49,9 @@ def levenberg_marquardt(residual_and_jacobian: Callable, residual: Callable, x0:
                         ) -> SolveResult:
     """Levenberg-Marquardt with Marquardt's diagonal scaling and Nielsen's damping update.
 
-    residual_and_jacobian(x) -> (r, J) over all rows and all columns; residual(x) -> r, which
-    evaluates the trial points (a rejected one then costs no Jacobian).
+    residual_and_jacobian(x) -> (r, J) over all rows and all columns, J dense or in blocks
+    (`SegmentJacobian`); residual(x) -> r, which evaluates the trial points (a rejected one
+    then costs no Jacobian).
     Columns with no sensitivity (a parameter the data cannot see) get a floor on their
     scaling so the step stays finite; they simply do not move.
     """
@@ -61,8 +67,8 @@ def levenberg_marquardt(residual_and_jacobian: Callable, residual: Callable, x0:
     converged, message, it = False, "maximum iterations reached", 0
     stalled = False
     for it in range(1, max_iter + 1):
-        A = J.T @ J
-        g = J.T @ r
+        A = gram(J)
+        g = rmatvec(J, r)
         d = np.diag(A).copy()
         d = np.maximum(d, 1e-12 * max(float(d.max()), 1e-300))
         while True:

@@ -14,6 +14,8 @@ import dataclasses
 
 import numpy as np
 
+from .jacobian import gram
+
 # A parameter whose relative standard deviation exceeds this is reported as not identifiable
 # from the data (its interval is still given, and is wide).
 IDENTIFIABLE_REL_STD = 0.25
@@ -51,7 +53,8 @@ def _combination_words(names, v, threshold=0.25):
 
 def gauss_newton_uncertainty(J: np.ndarray, residual: np.ndarray, n_params: int,
                              names, values, noise_known: bool) -> Uncertainty:
-    """J: weighted Jacobian at the optimum, columns = P log-parameters then the states."""
+    """J: weighted Jacobian at the optimum (dense or in blocks), columns = P log-parameters
+    then the states."""
     names = tuple(names)
     P = n_params
     n, m = J.shape
@@ -60,7 +63,7 @@ def gauss_newton_uncertainty(J: np.ndarray, residual: np.ndarray, n_params: int,
     # With noise levels estimated from the residuals chi2_red is ~1 by construction; with
     # given levels, a poor model fit (chi2_red > 1) inflates the intervals, never shrinks them.
     scale = chi2_red if not noise_known else max(1.0, chi2_red)
-    A = J.T @ J
+    A = gram(J)
     if P == 0:
         return Uncertainty(names, np.array([]), np.array([]), np.array([]), np.zeros((0, 2)),
                            np.zeros((0, 0)), np.array([]), np.zeros((0, 0)),

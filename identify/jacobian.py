@@ -1,0 +1,148 @@
+"""The Jacobian of the multiple-shooting residual in its block form.
+
+Rows: the S segments' data rows (R each, segment after segment), then N continuity rows per
+link k (segment j_k's end state against segment n_k's start state). Columns: the P
+parameters, then N initial states per segment. A data row sees the parameters and its own
+segment's states only; a continuity row the parameters, the states of j_k (through its end
+state) and those of n_k (the identity, over the continuity scale). Stored as those blocks,
+J takes (R + 2N) (P + N) numbers per segment instead of the dense (P + N S) per row: 0.5 MB
+against 107 MB on the example log, whose dense Levenberg-Marquardt step spent about 5 s in
+NumPy copying and multiplying zeros, and which would grow with the square of a log's length.
+
+Levenberg-Marquardt and the Gauss-Newton covariance need only J^T J and J^T r, formed here
+block by block; `dense()` gives the matrix itself (for tests and the SciPy baseline).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class SegmentJacobian:
+    """J in blocks: data_p (S, R, P), data_s (S, R, N); link_p (K, N, P), link_from (K, N, N)
+    with respect to the states of segment link_seg[k], link_to (K, N) the diagonal with
+    respect to those of segment link_next[k].
+
+    `scale_rows` multiplies rows in place (the Huber weights); `restrict` selects rows and
+    free columns as `J[np.ix_(rows, free)]` would, without copying the blocks."""
+
+    def __init__(self, data_p, data_s, link_p, link_from, link_to, link_seg, link_next,
+                 rows=None, free=None):
+        self.data_p, self.data_s = data_p, data_s
+        self.link_p, self.link_from, self.link_to = link_p, link_from, link_to
+        self.link_seg, self.link_next = np.asarray(link_seg), np.asarray(link_next)
+        self.S, self.R, self.P = data_p.shape
+        self.N = data_s.shape[2]
+        self.K = link_p.shape[0]
+        self.n_rows = self.S * self.R + self.K * self.N
+        self.n_cols = self.P + self.N * self.S
+        self.rows = None if rows is None else np.asarray(rows)
+        self.free = np.arange(self.n_cols) if free is None else np.asarray(free)
+
+    @property
+    def shape(self):
+        return (self.n_rows if self.rows is None else len(self.rows), len(self.free))
+
+    def scale_rows(self, d):
+        """Multiply row i by d[i] (every row: before any restriction), in place."""
+        if self.rows is not None or len(self.free) != self.n_cols:
+            raise ValueError("scale_rows applies to the unrestricted Jacobian")
+        n_data = self.S * self.R
+        dd = d[:n_data].reshape(self.S, self.R, 1)
+        self.data_p *= dd
+        self.data_s *= dd
+        dl = d[n_data:].reshape(self.K, self.N)
+        self.link_p *= dl[..., None]
+        self.link_from *= dl[..., None]
+        self.link_to *= dl
+        return self
+
+    def restrict(self, rows, free):
+        """The rows `rows` (None: all) and columns `free` of this J, sharing its blocks."""
+        if self.rows is not None or len(self.free) != self.n_cols:
+            raise ValueError("restrict applies to the unrestricted Jacobian")
+        return SegmentJacobian(self.data_p, self.data_s, self.link_p, self.link_from,
+                               self.link_to, self.link_seg, self.link_next, rows, free)
+
+    def _row_weights(self):
+        """0/1 weight of every row of the full J: whether it is among the selected rows."""
+        if self.rows is None:
+            return np.ones(self.n_rows)
+        m = np.zeros(self.n_rows)
+        m[self.rows] = 1.0
+        return m
+
+    def _full_rows(self, r):
+        if self.rows is None:
+            return np.asarray(r, dtype=float)
+        out = np.zeros(self.n_rows)
+        out[self.rows] = r
+        return out
+
+    def gram(self) -> np.ndarray:
+        """J^T J over the selected rows and free columns."""
+        S, R, P, N = self.S, self.R, self.P, self.N
+        m = self._row_weights()
+        md = m[:S * R].reshape(S, R, 1)
+        ml = m[S * R:].reshape(self.K, N)
+        dp, ds = self.data_p * md, self.data_s * md
+        lp, lf, lt = self.link_p * ml[..., None], self.link_from * ml[..., None], self.link_to * ml
+        A = np.zeros((self.n_cols, self.n_cols))
+        A[:P, :P] = (np.einsum("srp,srq->pq", dp, self.data_p)
+                     + np.einsum("knp,knq->pq", lp, self.link_p))
+        ps = np.einsum("srp,srn->spn", dp, self.data_s)  # (S, P, N)
+        ss = np.einsum("srn,srm->snm", ds, self.data_s)  # (S, N, N)
+        for k, (j, n) in enumerate(zip(self.link_seg, self.link_next)):
+            ps[j] += lp[k].T @ self.link_from[k]
+            ps[n] += lp[k].T * self.link_to[k]
+            ss[j] += lf[k].T @ self.link_from[k]
+            ss[n] += np.diag(lt[k] * self.link_to[k])
+            cross = lf[k].T * self.link_to[k]  # (N over j) x (N over n)
+            cj, cn = P + N * j, P + N * n
+            A[cj:cj + N, cn:cn + N] += cross
+            A[cn:cn + N, cj:cj + N] += cross.T
+        for j in range(S):
+            c = P + N * j
+            A[:P, c:c + N] = ps[j]
+            A[c:c + N, :P] = ps[j].T
+            A[c:c + N, c:c + N] += ss[j]
+        return A[np.ix_(self.free, self.free)]
+
+    def rmatvec(self, r) -> np.ndarray:
+        """J^T r for r over the selected rows."""
+        S, R, P, N = self.S, self.R, self.P, self.N
+        rf = self._full_rows(r)
+        rd, rl = rf[:S * R].reshape(S, R), rf[S * R:].reshape(self.K, N)
+        g = np.zeros(self.n_cols)
+        g[:P] = np.einsum("srp,sr->p", self.data_p, rd) + np.einsum("knp,kn->p", self.link_p, rl)
+        gs = np.einsum("srn,sr->sn", self.data_s, rd)
+        np.add.at(gs, self.link_seg, np.einsum("knm,kn->km", self.link_from, rl))
+        np.add.at(gs, self.link_next, self.link_to * rl)
+        g[P:] = gs.ravel()
+        return g[self.free]
+
+    def dense(self) -> np.ndarray:
+        """The matrix itself (selected rows and free columns)."""
+        S, R, P, N = self.S, self.R, self.P, self.N
+        J = np.zeros((self.n_rows, self.n_cols))
+        n_data = S * R
+        J[:n_data, :P] = self.data_p.reshape(n_data, P)
+        for j in range(S):
+            J[j * R:(j + 1) * R, P + N * j:P + N * (j + 1)] = self.data_s[j]
+        for k, (j, n) in enumerate(zip(self.link_seg, self.link_next)):
+            rows = slice(n_data + N * k, n_data + N * (k + 1))
+            J[rows, :P] = self.link_p[k]
+            J[rows, P + N * j:P + N * (j + 1)] = self.link_from[k]
+            J[rows, P + N * n:P + N * (n + 1)] += np.diag(self.link_to[k])
+        rows = slice(None) if self.rows is None else self.rows
+        return J[rows][:, self.free]
+
+
+def gram(J) -> np.ndarray:
+    """J^T J of a dense or a block Jacobian."""
+    return J.gram() if isinstance(J, SegmentJacobian) else J.T @ J
+
+
+def rmatvec(J, r) -> np.ndarray:
+    """J^T r of a dense or a block Jacobian."""
+    return J.rmatvec(r) if isinstance(J, SegmentJacobian) else J.T @ r
