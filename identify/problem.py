@@ -142,9 +142,16 @@ class Problem:
                             substeps=self.substeps, scheme=self.scheme, rover=self.rover)
         self._last_jvps = None
 
-    def _args(self, theta, states):
+    def _args(self, theta, states, slots=None):
+        """Arguments of the compiled programs. slots: the segment each of the S rollout slots
+        runs from its row of `states` (None: segment k in slot k)."""
+        terrains, inputs, u_sample = self._terrains, self._inputs, self._u_sample
+        if slots is not None:
+            terrains, inputs = (jax.tree_util.tree_map(lambda a: a[slots], tree)
+                                for tree in (terrains, inputs))
+            u_sample = u_sample[slots]
         return (jnp.asarray(theta), jnp.asarray(states), jnp.asarray(self.ref_values),
-                self.base, self._terrains, self._inputs, self._u_sample)
+                self.base, terrains, inputs, u_sample)
 
     def _outputs(self, theta, states):
         args = self._args(theta, states)
@@ -190,9 +197,13 @@ class Problem:
 
     def _assemble_residual(self, pred, end, states):
         data = ((pred - self.seg.y) * self._weights()).ravel()
-        cont = ((states[self.next_index] - end[self.valid_next]) / self.continuity_scale
-                * self.continuity_weight).ravel()
-        return np.concatenate([data, cont])
+        return np.concatenate([data, self._continuity(states, end)])
+
+    def _continuity(self, states, end, links=slice(None)):
+        """Continuity rows of links `links`: (next segment's start - this one's end) / scale,
+        NumPy or JAX arrays alike."""
+        j, nxt = self.valid_next[links], self.next_index[links]
+        return ((states[nxt] - end[j]) / self.continuity_scale * self.continuity_weight).ravel()
 
     def residual_and_blocks(self, theta, states):
         """Residual vector r and the Jacobian dr/d(theta, states) (states flattened S x N) in
@@ -225,9 +236,7 @@ class Problem:
         pred, end = self._segment_outputs(theta, states)
         w = jnp.asarray(self._weights())
         data = ((pred - jnp.asarray(self.seg.y)) * w).ravel()
-        cont = ((states[self.next_index] - end[self.valid_next]) / self.continuity_scale
-                * self.continuity_weight).ravel()
-        return jnp.concatenate([data, cont])
+        return jnp.concatenate([data, self._continuity(states, end)])
 
     def loss_function(self, rows):
         """0.5 |r[rows]|^2 as a JAX-traceable function of the full unknown vector."""
@@ -293,10 +302,7 @@ class StatesOnly:
             n = len(idx)
             fill = np.concatenate([idx, np.full(S - n, idx[0])])
             st = np.concatenate([starts[k:k + S], np.repeat(starts[k:k + 1], S - n, 0)])
-            args = (jnp.asarray(self.theta), jnp.asarray(st), jnp.asarray(pb.ref_values),
-                    pb.base, jax.tree_util.tree_map(lambda a: a[fill], pb._terrains),
-                    jax.tree_util.tree_map(lambda a: a[fill], pb._inputs),
-                    pb._u_sample[fill])
+            args = pb._args(self.theta, st, fill)
             pred, end = _programs(args, pb._static)[0](*args)
             preds.append(np.asarray(pred)[:n])
             ends.append(np.asarray(end)[:n])
@@ -309,9 +315,7 @@ class StatesOnly:
         end = self.end.copy()
         end[self.segs] = end_mine
         data = ((pred - self.y) * self.w).ravel()
-        j, nxt = pb.valid_next[self.links], pb.next_index[self.links]
-        cont = ((states[nxt] - end[j]) / pb.continuity_scale * pb.continuity_weight).ravel()
-        return np.concatenate([data, cont])
+        return np.concatenate([data, pb._continuity(states, end, self.links)])
 
     def residual(self, xr) -> np.ndarray:
         xr = np.asarray(xr, dtype=float)
