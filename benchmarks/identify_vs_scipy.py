@@ -10,8 +10,8 @@ Runs, in this order, in one process (float64):
    arguments): Levenberg-Marquardt on the autodiff (forward-mode) Jacobian; the time includes
    compiling that Jacobian;
 2. ours, warm: the same fit again (compiled program reused); compile = cold - warm;
-3. the compile time of the residual-only forward model the baselines use (first call minus
-   second call of `Problem.residual` on the same shapes);
+3. the compile time of the residual-only forward model the baselines use (traced, lowered
+   and compiled afresh: our fit already compiled it beside its Jacobian);
 4. SciPy trf with `jac_sparsity` (grouped finite differences), warm;
 5. SciPy trf with dense finite differences, warm, stopped after --dense-max-seconds.
 A baseline's "cold" time is its warm time plus (3). No persistent compilation cache is used
@@ -67,10 +67,14 @@ def main(argv=None) -> int:
                     help="run our fit once (no warm rerun; compile time not separated)")
     args = ap.parse_args(argv)
 
+    from rover_jax.devices import expose_cpu_cores
+
+    expose_cpu_cores()  # one CPU device per core, as `rover-jax identify` runs
     import jax
 
     jax.config.update("jax_enable_x64", True)
     from identify import baseline
+    from identify import problem as problem_mod
     from identify.fit import fit_logs
 
     seconds = args.seconds if args.seconds is not None else (QUICK_SECONDS if args.quick else None)
@@ -85,7 +89,7 @@ def main(argv=None) -> int:
            {k: (list(v) if isinstance(v, tuple) else v) for k, v in kwargs.items()},
            "truth": {n: float(truth[n]) for n in kwargs["fit"] if n in truth},
            "persistent_cache": os.environ.get("JAX_COMPILATION_CACHE_DIR") or None,
-           "device": str(jax.devices()[0]), "runs": {}}
+           "device": str(jax.devices()[0]), "device_count": jax.device_count(), "runs": {}}
 
     # 1-2. ours
     say("ours (LM, autodiff Jacobian), cold ...")
@@ -102,14 +106,19 @@ def main(argv=None) -> int:
     problem, rows = ours.problem, ours.train_rows
     S, P = problem.S, problem.P
     n_free = P + (len(ours.x) - P) // S * (S - len(ours.validation_segments))
-    # 3. compile time of the forward model the baselines use
-    x = ours.x  # before any other call of the residual-only model
+    # 3. compile time of the forward model the baselines use: traced, lowered and compiled
+    # afresh, since our fit compiled it beside its Jacobian program and keeps it
+    # (identify.problem._programs), so a first call would find it compiled.
+    x = ours.x
+    program_args = problem._args(x[:P], x[P:].reshape(S, -1))
+    jax.clear_caches()  # else JAX hands back the executable it compiled for our fit
     t0 = time.perf_counter()
+    problem_mod._outputs_jit.lower(*program_args, **problem._static).compile()
+    fwd_compile = time.perf_counter() - t0
     problem.residual(x[:P], x[P:].reshape(S, -1))
     t1 = time.perf_counter()
     problem.residual(x[:P], x[P:].reshape(S, -1))
     t2 = time.perf_counter()
-    fwd_compile = max((t1 - t0) - (t2 - t1), 0.0)
     out["forward_compile_s"] = fwd_compile
     out["forward_eval_s"] = t2 - t1
     say(f"  forward model: compile {fwd_compile:.1f} s, one residual evaluation {t2 - t1:.4f} s")
@@ -179,7 +188,8 @@ def _fmt(v, spec):
 def _print_table(out):
     print(f"\nexample log, first {out['log_seconds']:.2f} s: {out['segments']} segments, "
           f"{out['free_unknowns_train']} free unknowns, {out['train_rows']} residual rows; "
-          f"device {out['device']}; persistent compile cache: {out['persistent_cache'] or 'off'}")
+          f"device {out['device']} (x{out['device_count']}); "
+          f"persistent compile cache: {out['persistent_cache'] or 'off'}")
     head = (f"{'run':<17}{'cold s':>9}{'warm s':>9}{'compile':>9}{'iter':>6}{'jac':>6}"
             f"{'res.evals':>10}{'final cost':>14}{'max|rel err|':>14}{'t/ours cold':>12}"
             f"{'t/ours warm':>12}{'err/ours':>9}")

@@ -5,9 +5,10 @@ link k (segment j_k's end state against segment n_k's start state). Columns: the
 parameters, then N initial states per segment. A data row sees the parameters and its own
 segment's states only; a continuity row the parameters, the states of j_k (through its end
 state) and those of n_k (the identity, over the continuity scale). Stored as those blocks,
-J takes (R + 2N) (P + N) numbers per segment instead of the dense (P + N S) per row: 0.5 MB
-against 107 MB on the example log, whose dense Levenberg-Marquardt step spent about 5 s in
-NumPy copying and multiplying zeros, and which would grow with the square of a log's length.
+J takes about (R + N) (P + N) numbers per segment instead of the dense P + N S per row:
+4 MB against 107 MB on the example log (40 segments; its dense Levenberg-Marquardt steps
+spent about 5 s in NumPy copying and multiplying zeros), 13 MB against 0.95 GB for a 60 s
+log: the dense matrix grows with the square of a log's length.
 
 Levenberg-Marquardt and the Gauss-Newton covariance need only J^T J and J^T r, formed here
 block by block; `dense()` gives the matrix itself (for tests and the SciPy baseline).

@@ -121,19 +121,19 @@ def test_our_optimum_is_the_optimum_of_the_fd_problem(ours):
 def test_scipy_baseline_runs_every_solve_of_the_fit_through_scipy(log_path, ours):
     """`fit_logs_scipy` (the benchmark's baseline, whose full run is slow) replaces every
     Levenberg-Marquardt solve of fit_logs by `least_squares`, to the end of the fit: here on
-    a budget of 3 evaluations per loose-continuity stage and 30 at full weight. Every stage
+    a budget of 3 evaluations per loose-continuity stage and 8 at full weight. Every stage
     must go through SciPy at its own continuity weight, and the fit must end well below the
     cost of its start."""
     kw = {**KW, "max_iter": 3}
-    base = fit_logs_scipy([read_log(log_path)], jac="sparse", final_max_nfev=30, **kw)
+    base = fit_logs_scipy([read_log(log_path)], jac="sparse", final_max_nfev=8, **kw)
     assert base.finished, base.message
     weights = [w for _, w, *_ in base.stage_log]
     assert weights[:3] == [0.01, 0.1, 1.0] and weights[-1] == 1.0
     assert [c for c, *_ in base.stage_log] == list(range(1, len(base.stage_log) + 1))
     # The loose-continuity stages keep fit_logs' budget; at full weight SciPy runs to its
-    # own tests within final_max_nfev.
+    # own tests or to final_max_nfev.
     nfev = [n for _, _, _, n, *_ in base.stage_log]
-    assert all(0 < n <= (3 if w < 1 else 30) for w, n in zip(weights, nfev)), nfev
+    assert all(0 < n <= (3 if w < 1 else 8) for w, n in zip(weights, nfev)), nfev
     assert max(n for w, n in zip(weights, nfev) if w == 1.0) > 3, nfev
     assert base.nfev == sum(nfev) and base.n_residual_evals > base.nfev  # + the differences
     p, rows = base.fit.problem, base.fit.train_rows
