@@ -30,7 +30,7 @@ from rover_jax.params import ParameterError
 
 from . import rovers as rovers_mod
 from .data import build_segments, check_logs, terrain_for_log
-from .jacobian import SegmentJacobian
+from .jacobian import scale_rows
 from .problem import Problem, StatesOnly
 from .rovers import RoverID
 from .solvers import SolveResult, levenberg_marquardt, optax_then_lbfgs
@@ -332,11 +332,7 @@ def _huber(rj, res, k):
     def f(x):
         r, J = rj(x)  # a fresh J: scaled in place
         p, d = phi(r)
-        if isinstance(J, SegmentJacobian):
-            J.scale_rows(d)
-        else:
-            J *= d[:, None]
-        return p, J
+        return p, scale_rows(J, d)
 
     return f, lambda x: phi(res(x))[0]
 

@@ -139,6 +139,14 @@ class SegmentJacobian:
         return J[rows][:, self.free]
 
 
+def scale_rows(J, d):
+    """J with row i multiplied by d[i], in place, dense or in blocks."""
+    if isinstance(J, SegmentJacobian):
+        return J.scale_rows(d)
+    J *= d[:, None]
+    return J
+
+
 def gram(J) -> np.ndarray:
     """J^T J of a dense or a block Jacobian."""
     return J.gram() if isinstance(J, SegmentJacobian) else J.T @ J

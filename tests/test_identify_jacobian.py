@@ -3,7 +3,7 @@ matrix: the normal equations Levenberg-Marquardt and the covariance are formed f
 
 import numpy as np
 
-from identify.jacobian import SegmentJacobian, gram, rmatvec
+from identify.jacobian import SegmentJacobian, gram, rmatvec, scale_rows
 from identify.solvers import levenberg_marquardt
 
 
@@ -38,8 +38,8 @@ def test_normal_equations_equal_the_dense_ones_after_scaling_and_restriction():
     D = _dense_reference(J)
     np.testing.assert_array_equal(J.dense(), D)
     d = rng.uniform(0.1, 1.0, size=J.n_rows)
-    J.scale_rows(d)
-    D = D * d[:, None]
+    assert scale_rows(J, d) is J
+    D = scale_rows(D, d)
     rows = np.sort(rng.choice(J.n_rows, size=J.n_rows - 9, replace=False))
     free = np.sort(rng.choice(J.n_cols, size=J.n_cols - 5, replace=False))
     Jr, Dr = J.restrict(rows, free), D[np.ix_(rows, free)]
