@@ -290,13 +290,11 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     pred, _ = problem.predictions(x[:P], x[P:].reshape(S, N))
     validation_rms = {}
     if validation.any():
-        free_val = state_cols[validation].ravel()
-        _, x_val = _fit_states(problem, x, np.nonzero(validation)[0], 15)
-        pred_val, _ = problem.predictions(x_val[:P], x_val[P:].reshape(S, N))
+        # x with the held-out segments' states refitted (nothing else moves)
+        _, x = _fit_states(problem, x, np.nonzero(validation)[0], 15)
+        pred, _ = problem.predictions(x[:P], x[P:].reshape(S, N))
         m = seg.mask & validation[:, None, None]
-        validation_rms = _rms(pred_val, seg.y, m, channels)
-        x = np.where(np.isin(np.arange(len(x)), free_val), x_val, x)
-        pred = pred_val
+        validation_rms = _rms(pred, seg.y, m, channels)
     rms = _rms(pred, seg.y, seg.mask & ~validation[:, None, None], channels)
     return FitResult(names=fit, values=problem.values(x[:P]),
                      start=problem.ref_values, uncertainty=unc, rms=rms,

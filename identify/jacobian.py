@@ -139,6 +139,14 @@ class SegmentJacobian:
         return J[rows][:, self.free]
 
 
+def restrict(J, rows, free):
+    """Rows `rows` (None: all) and columns `free` of a dense J (copied once) or of a block J
+    (not copied)."""
+    if isinstance(J, SegmentJacobian):
+        return J.restrict(rows, free)
+    return J[:, free] if rows is None else J[np.ix_(rows, free)]
+
+
 def scale_rows(J, d):
     """J with row i multiplied by d[i], in place, dense or in blocks."""
     if isinstance(J, SegmentJacobian):

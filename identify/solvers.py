@@ -16,7 +16,7 @@ import os
 
 import numpy as np
 
-from .jacobian import SegmentJacobian, gram, rmatvec
+from .jacobian import gram, restrict, rmatvec
 
 _DEBUG = bool(os.environ.get("ROVER_JAX_LM_DEBUG"))
 
@@ -34,13 +34,8 @@ class SolveResult:
 
 
 def _restrict(r, J, rows, free):
-    """The rows and free columns of (r, J): a dense J copied once, a block J (identify/
-    jacobian.py) not at all."""
-    if isinstance(J, SegmentJacobian):
-        return (r if rows is None else r[rows]), J.restrict(rows, free)
-    if rows is None:
-        return r, J[:, free]
-    return r[rows], J[np.ix_(rows, free)]
+    """The rows and free columns of (r, J)."""
+    return (r if rows is None else r[rows]), restrict(J, rows, free)
 
 
 def levenberg_marquardt(residual_and_jacobian: Callable, residual: Callable, x0: np.ndarray,
