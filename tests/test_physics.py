@@ -100,6 +100,28 @@ def test_mass_matrix_symmetric_positive_definite():
     assert eig.min() > 0.1, eig.min()  # the smallest inertia is the arm's, ~1.7 kg m^2
 
 
+@jax.jit
+def _kinematics_both(q, qd):
+    hand = model.kinematics(P, REF, SINE, q, qd)
+    ref = model.kinematics_autodiff(P, REF, SINE, q, qd)
+    return (hand.pos, hand.vel, hand.jac, hand.kappa), (ref.pos, ref.vel, ref.jac, ref.kappa)
+
+
+def test_hand_derived_kinematics_equal_autodiff_of_the_positions():
+    """The hand-written Jacobians and velocity-product terms (model.kinematics) against
+    forward-mode autodiff of the one position function (model.strut_lengths_and_points),
+    on the sine terrain's slopes, at pitches and rates well away from the static state."""
+    q, qd = _random_configurations(6, seed=3)
+    q = q.at[:, 0].set(jnp.array([0.4, 0.7, 1.3, 1.9, 2.6, 3.3]))
+    for i in range(q.shape[0]):
+        hand, ref = _kinematics_both(q[i], qd[i])
+        for name, a, b in zip(("pos", "vel", "jac", "kappa"), hand, ref):
+            scale = float(jnp.max(jnp.abs(b)))
+            assert scale > 0.1, name  # every quantity is exercised, not trivially zero
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0,
+                                       atol=1e-12 * scale, err_msg=name)
+
+
 def _positions_independent(p, ref, terrain, qb):
     """MODEL.md section 3, written out again without the model's code: chassis CoM, arm CoM,
     wheel centres (x, z) and strut lengths, the strut length found by plain fixed-point
