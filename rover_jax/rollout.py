@@ -33,7 +33,7 @@ from .logs import PLANAR_INPUTS, PLANAR_OUTPUTS
 from .model import State, StaticRef
 from .params import Params
 from .statics import static_equilibrium
-from .terrain import Terrain
+from .terrain import Terrain, prepare
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,6 +117,9 @@ def rollout(params: Params, terrain: Terrain, state0: State, inputs: Inputs, *,
     records is a pytree with leading axis K // record_every (None if record is None).
     """
     rover = PLANAR if rover is None else rover
+    # Every step reads the terrain at each wheel several times: build its coefficient table
+    # once for the whole rollout.
+    terrain = prepare(terrain)
     law = rover.default_law() if law is None else law
     step = rover.step(scheme)
     ref = rover.reference(params) if ref is None else ref

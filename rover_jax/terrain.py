@@ -21,6 +21,8 @@ import numpy as np
 
 __all__ = [
     "Terrain",
+    "TerrainTable",
+    "prepare",
     "TerrainSpecError",
     "TERRAIN_KINDS",
     "ISO8608_CLASSES",
@@ -62,6 +64,27 @@ jax.tree_util.register_dataclass(
 )
 
 
+@dataclasses.dataclass(frozen=True)
+class TerrainTable:
+    """A `Terrain` made ready for many reads (`prepare`): the interpolant's polynomial
+    coefficients per grid cell, so one read gathers six numbers and runs Horner's rule.
+
+    x0, dx, mu_scale: as in `Terrain`; coeffs: (6, N - 1) (a batch: leading axes) coefficients a_k of each cell's
+    quintic in s = t - 1/2 (`_cell_coefficients`). Every evaluation function takes either
+    form and gives the same values to rounding; a rollout prepares its terrain once.
+    """
+
+    x0: jax.Array
+    dx: jax.Array
+    coeffs: jax.Array
+    mu_scale: jax.Array
+
+
+jax.tree_util.register_dataclass(
+    TerrainTable, data_fields=["x0", "dx", "coeffs", "mu_scale"], meta_fields=[]
+)
+
+
 class TerrainSpecError(ValueError):
     """A terrain spec string (or the profile file it names) is malformed; message is one line."""
 
@@ -99,9 +122,20 @@ def stack_terrains(terrains: list[Terrain]) -> Terrain:
 # Evaluation (pure jnp: jit, vmap and grad safe)
 
 
-def _cell(terrain: Terrain, x):
-    """Cell index i (int) and local coordinate t in [0, 1] of x, clamped into the grid."""
+def prepare(terrain: Terrain | TerrainTable) -> TerrainTable:
+    """The coefficient table of `terrain` (unchanged if it is one already): O(N) work once,
+    differentiable in the heights, against four gathers and the Hermite data per read."""
+    if isinstance(terrain, TerrainTable):
+        return terrain
     n = terrain.heights.shape[-1]
+    i = jnp.arange(n - 1)
+    coeffs = jnp.stack(_cell_coefficients(*_node_data(terrain.heights, i)), axis=-2)
+    return TerrainTable(terrain.x0, terrain.dx, coeffs, terrain.mu_scale)
+
+
+def _cell(terrain: Terrain | TerrainTable, x):
+    """Cell index i (int) and local coordinate t in [0, 1] of x, clamped into the grid."""
+    n = terrain.mu_scale.shape[-1]
     # Clamping x (rather than the cell coordinate afterwards) is what gives the constant
     # extension beyond the edges a zero, finite derivative: clip's gradient is 0 outside.
     x_end = terrain.x0 + (n - 1) * terrain.dx
@@ -113,15 +147,13 @@ def _cell(terrain: Terrain, x):
     return i, t
 
 
-def _node_data(terrain: Terrain, x):
-    """Cell, local coordinate and the quintic Hermite data (values, slopes and curvatures in
-    cell units) at both ends of the cell of x: four gathered heights."""
-    h = terrain.heights
-    n = h.shape[-1]
-    i, t = _cell(terrain, x)
+def _node_data(heights, i):
+    """Quintic Hermite data of cell i: values, slopes and curvatures (in cell units) at its two
+    ends, from the four neighbouring heights."""
+    n = heights.shape[-1]
     im1 = jnp.clip(i - 1, 0, n - 1)
     ip2 = jnp.clip(i + 2, 0, n - 1)
-    hm, h0, h1, hp = h[im1], h[i], h[i + 1], h[ip2]
+    hm, h0, h1, hp = (heights[..., j] for j in (im1, i, i + 1, ip2))
     # Central differences; zero slope and curvature at the two edge nodes, so the curve joins
     # the constant extension outside the grid C^2.
     left_inside = i > 0
@@ -130,46 +162,61 @@ def _node_data(terrain: Terrain, x):
     c0 = jnp.where(left_inside, h1 - 2.0 * h0 + hm, 0.0)
     m1 = jnp.where(right_inside, 0.5 * (hp - h0), 0.0)
     c1 = jnp.where(right_inside, hp - 2.0 * h1 + h0, 0.0)
-    return t, h0, m0, c0, h1, m1, c1
+    return h0, m0, c0, h1, m1, c1
 
 
-def _quintic(t, h0, m0, c0, h1, m1, c1):
-    """Value and first two t-derivatives of the quintic Hermite interpolant on [0, 1]."""
-    t2 = t * t
-    t3 = t2 * t
-    t4 = t3 * t
-    t5 = t4 * t
-    value = ((1 - 10 * t3 + 15 * t4 - 6 * t5) * h0 + (t - 6 * t3 + 8 * t4 - 3 * t5) * m0
-             + (0.5 * t2 - 1.5 * t3 + 1.5 * t4 - 0.5 * t5) * c0
-             + (10 * t3 - 15 * t4 + 6 * t5) * h1 + (-4 * t3 + 7 * t4 - 3 * t5) * m1
-             + (0.5 * t3 - t4 + 0.5 * t5) * c1)
-    d1 = ((-30 * t2 + 60 * t3 - 30 * t4) * h0 + (1 - 18 * t2 + 32 * t3 - 15 * t4) * m0
-          + (t - 4.5 * t2 + 6 * t3 - 2.5 * t4) * c0 + (30 * t2 - 60 * t3 + 30 * t4) * h1
-          + (-12 * t2 + 28 * t3 - 15 * t4) * m1 + (1.5 * t2 - 4 * t3 + 2.5 * t4) * c1)
-    d2 = ((-60 * t + 180 * t2 - 120 * t3) * h0 + (-36 * t + 96 * t2 - 60 * t3) * m0
-          + (1 - 9 * t + 18 * t2 - 10 * t3) * c0 + (60 * t - 180 * t2 + 120 * t3) * h1
-          + (-24 * t + 84 * t2 - 60 * t3) * m1 + (3 * t - 12 * t2 + 10 * t3) * c1)
-    return value, d1, d2
+def _cell_coefficients(h0, m0, c0, h1, m1, c1):
+    """Coefficients a_0..a_5 of the cell's quintic Hermite interpolant as a polynomial in the
+    centred coordinate s = t - 1/2 (|s| <= 1/2), from its end data (`_node_data`).
+
+    Why this form: evaluated by Horner's rule it costs a fifth of the Hermite basis form, whose
+    three outputs (value, slope, curvature) share so many terms that XLA's CPU backend emits
+    them as one unvectorised loop (12 ns a read against 2.5 ns, measured); centring on the
+    cell keeps the float32 rounding that of the Hermite form (the monomial basis in t loses a
+    factor 4 on the curvature).
+    """
+    # The Hermite basis expanded about t = 1/2 (exact binary fractions).
+    q, mp, md, cs, cd = h1 - h0, m0 + m1, m0 - m1, c0 + c1, c0 - c1
+    a0 = 0.5 * (h0 + h1) + 0.15625 * md + 0.015625 * cs
+    a1 = 1.875 * q - 0.4375 * mp - 0.03125 * cd
+    a2 = -0.75 * md - 0.125 * cs
+    a3 = -5.0 * q + 2.5 * mp + 0.25 * cd
+    a4 = 0.5 * md + 0.25 * cs
+    a5 = 6.0 * q - 3.0 * mp - 0.5 * cd
+    return a0, a1, a2, a3, a4, a5
 
 
-def height(terrain: Terrain, x) -> jax.Array:
+def _read(terrain: Terrain | TerrainTable, x):
+    """Centred coordinate s and the six coefficients of the cell of x."""
+    i, t = _cell(terrain, x)
+    if isinstance(terrain, TerrainTable):
+        a = tuple(terrain.coeffs[k][i] for k in range(6))
+    else:
+        a = _cell_coefficients(*_node_data(terrain.heights, i))
+    return t - 0.5, a
+
+
+def height(terrain: Terrain | TerrainTable, x) -> jax.Array:
     """Ground height h(x) [m] at scalar x [m]: quintic Hermite interpolation on the grid.
 
     Node slopes and curvatures are central differences (zero at the two edge nodes, where
     the curve joins the constant extension outside the grid), so h is C^2 everywhere: the
     wheels' accelerations, which contain h'', are continuous, and integrators keep their
     order and gradients their accuracy on sampled terrain. Only the four neighbouring
-    heights are gathered, so cost does not grow with N.
+    heights (or one cell's coefficients) are gathered, so cost does not grow with N.
     """
-    return _quintic(*_node_data(terrain, x))[0]
+    s, (a0, a1, a2, a3, a4, a5) = _read(terrain, x)
+    return a0 + s * (a1 + s * (a2 + s * (a3 + s * (a4 + s * a5))))
 
 
-def height_taylor(terrain: Terrain, x):
-    """(h, h', h'') of `height` at scalar x, from one gather of the four neighbouring
-    heights: what the rover kinematics needs to place a wheel and differentiate its position
-    twice without re-reading the grid."""
-    n = terrain.heights.shape[-1]
-    value, d1, d2 = _quintic(*_node_data(terrain, x))
+def height_taylor(terrain: Terrain | TerrainTable, x):
+    """(h, h', h'') of `height` at scalar x, from one cell's data: what the rover kinematics
+    needs to place a wheel and differentiate its position twice without re-reading the grid."""
+    n = terrain.mu_scale.shape[-1]
+    s, (a0, a1, a2, a3, a4, a5) = _read(terrain, x)
+    value = a0 + s * (a1 + s * (a2 + s * (a3 + s * (a4 + s * a5))))
+    d1 = a1 + s * (2.0 * a2 + s * (3.0 * a3 + s * (4.0 * a4 + s * (5.0 * a5))))
+    d2 = 2.0 * a2 + s * (6.0 * a3 + s * (12.0 * a4 + s * (20.0 * a5)))
     # Outside the grid the profile is the constant edge height.
     x_end = terrain.x0 + (n - 1) * terrain.dx
     inside = (x >= terrain.x0) & (x <= x_end)
@@ -177,12 +224,12 @@ def height_taylor(terrain: Terrain, x):
             jnp.where(inside, d2 / terrain.dx**2, 0.0))
 
 
-def slope(terrain: Terrain, x) -> jax.Array:
+def slope(terrain: Terrain | TerrainTable, x) -> jax.Array:
     """dh/dx [1] at scalar x, by autodiff of `height`."""
     return jax.grad(height, argnums=1)(terrain, x)
 
 
-def friction_scale(terrain: Terrain, x) -> jax.Array:
+def friction_scale(terrain: Terrain | TerrainTable, x) -> jax.Array:
     """Friction multiplier [1] at scalar x: piecewise-linear in mu_scale, clamped at the edges."""
     i, t = _cell(terrain, x)
     s = terrain.mu_scale

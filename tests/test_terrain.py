@@ -1,3 +1,5 @@
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -89,8 +91,11 @@ def test_vmap_over_stacked_batch_equals_loop():
         assert float(hb[k]) == float(T.height(ter, xs[k]))
         assert float(sb[k]) == float(T.slope(ter, xs[k]))
         assert float(fb[k]) == float(T.friction_scale(ter, xs[k]))
+    # Compiled against compiled: XLA may contract a multiply-add into one FMA where eager
+    # dispatch rounds twice, so eager and jitted values can differ in the last bit.
     jitted = jax.jit(jax.vmap(T.height, in_axes=(0, None)))
-    np.testing.assert_array_equal(jitted(batch, 5.0), [T.height(t, 5.0) for t in ters])
+    single = jax.jit(T.height)
+    np.testing.assert_array_equal(jitted(batch, 5.0), [single(t, 5.0) for t in ters])
 
 
 def test_friction_scale_linear_and_clamped():
@@ -228,3 +233,37 @@ def test_bad_profile_files(tmp_path, body, fragment):
     with pytest.raises(T.TerrainSpecError) as e:
         T.parse_terrain_spec(f"file:{p}")
     assert fragment in str(e.value) and "bad.csv" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_coefficient_table_equals_reads_from_heights_and_hermite_form():
+    """`prepare`'s per-cell table (what rollouts read) gives the interpolant of the heights:
+    the same values as reading the heights directly, and the Hermite-basis form of the NumPy
+    reference (an independent derivation of the same quintic), also across the grid edges;
+    batched, and for gradients with respect to the heights."""
+    from rover_jax._numpy_ref import NpTerrain
+
+    ters = [T.iso8608("D", 3), T.bump(0.1, 0.3, 2.0, length=8.0, dx=0.02, x_start=-1.0),
+            T.sine(0.05, 2.0)]
+    taylor = jax.jit(jax.vmap(lambda ter, x: jnp.stack(T.height_taylor(ter, x)), (None, 0)))
+    for ter in ters:
+        x_end = float(ter.x0 + (ter.heights.shape[0] - 1) * ter.dx)
+        xs = np.concatenate([np.random.default_rng(1).uniform(float(ter.x0) - 1.0, x_end + 1.0,
+                                                              400), _grid_x(ter)[:3]])
+        direct, table = taylor(ter, xs), taylor(T.prepare(ter), xs)
+        reference = np.array([NpTerrain(ter).taylor(x) for x in xs])
+        # Rounding only: the curvature, h'' = (cell-unit value) / dx^2, is a difference of
+        # terms some 40x larger than itself on these grids, so it carries a few 1e-14.
+        scale = np.max(np.abs(reference), axis=0)
+        assert np.all(np.max(np.abs(table - direct), axis=0) <= 1e-13 * scale)
+        assert np.all(np.max(np.abs(table - reference), axis=0) <= 1e-12 * scale)
+    batch = T.prepare(T.stack_terrains([ters[0], ters[2]]))
+    for k in (0, 1):
+        one = jax.tree_util.tree_map(lambda a: a[k], batch)
+        np.testing.assert_array_equal(one.coeffs, T.prepare(ters[2 * k]).coeffs)
+    x = jnp.asarray(3.3)
+    g_direct = jax.grad(lambda h: T.height_taylor(dataclasses.replace(ters[0], heights=h), x)[2])
+    g_table = jax.grad(lambda h: T.height_taylor(
+        T.prepare(dataclasses.replace(ters[0], heights=h)), x)[2])
+    gd, gt = g_direct(ters[0].heights), g_table(ters[0].heights)
+    assert np.count_nonzero(gd) == 4  # the curvature depends on the four heights around x
+    np.testing.assert_allclose(gt, gd, rtol=0, atol=1e-12 * np.max(np.abs(gd)))
