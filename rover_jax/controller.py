@@ -43,6 +43,7 @@ from . import model
 from .actuators import ForceLoop
 from .devices import per_device, shard_if_divisible
 from .model import State, StaticRef
+from .model import small_matmul as mm
 from .params import Params, paper_params
 from .rollout import initial_state, rollout, uniform_inputs
 from .statics import static_equilibrium
@@ -172,20 +173,32 @@ def init_stats(state0: State) -> ControllerStats:
 def solve_small(A, b):
     """A^-1 b for a small (n, n) A, b (n,) or (n, k): Gauss-Jordan with partial pivoting,
     unrolled. Batched LAPACK calls for 3x3 and 4x4 systems cost more than the arithmetic, on
-    CPU and GPU alike, and they dominate a vmapped control step."""
+    CPU and GPU alike, and they dominate a vmapped control step.
+
+    The pivot search and the row swaps are comparisons and selects over static rows, not a
+    gather: with gathers, each elimination step's row index would depend on the previous
+    step's values, and XLA on CPU, fusing the steps into one kernel, recomputes that chain
+    for every gathered element.
+    """
     n = A.shape[0]
     vec = b.ndim == 1
     M = jnp.concatenate([A, b[:, None] if vec else b], axis=1)
-    rows = jnp.arange(n)
+    rows = [M[r] for r in range(n)]
     for k in range(n):
-        piv = k + jnp.argmax(jnp.abs(M[k:, k]))
-        perm = jnp.where(rows == k, piv, jnp.where(rows == piv, k, rows))
-        M = M[perm]
-        pivot_row = M[k] / M[k, k]
-        factor = jnp.where(rows == k, 0.0, M[:, k])
-        M = M - factor[:, None] * pivot_row[None, :]
-        M = M.at[k].set(pivot_row)
-    x = M[:, n:]
+        # Partial pivoting: the first row at or below k with the largest |M[r, k]|.
+        piv, best = jnp.asarray(k), jnp.abs(rows[k][k])
+        for r in range(k + 1, n):
+            better = jnp.abs(rows[r][k]) > best
+            piv, best = jnp.where(better, r, piv), jnp.where(better, jnp.abs(rows[r][k]), best)
+        pivot_row = rows[k]
+        for r in range(k + 1, n):
+            pivot_row = jnp.where(piv == r, rows[r], pivot_row)
+        old_k = rows[k]
+        for r in range(k + 1, n):
+            rows[r] = jnp.where(piv == r, old_k, rows[r])
+        pivot_row = pivot_row / pivot_row[k]
+        rows = [pivot_row if r == k else rows[r] - rows[r][k] * pivot_row for r in range(n)]
+    x = jnp.stack(rows)[:, n:]
     return x[:, 0] if vec else x
 
 
@@ -224,7 +237,7 @@ def generalised_inverse(J, H, inverse: str = "consistent"):
     "consistent": [P | p] = [J; H_Z]^-1, so q_b'' also satisfies the passive Z row.
     """
     if inverse == "paper":
-        P = J.T @ solve_small(J @ J.T, jnp.eye(3, dtype=J.dtype))
+        P = mm(J.T, solve_small(mm(J, J.T), jnp.eye(3, dtype=J.dtype)))
         return P, jnp.zeros((4,), J.dtype)
     if inverse == "consistent":
         A_inv = solve_small(jnp.concatenate([J, H[1:2]], axis=0), jnp.eye(4, dtype=J.dtype))
@@ -246,12 +259,12 @@ def task_model(H, C, G, J, Jd_qd, inverse: str = "consistent") -> TaskModel:
     G~ = (Gamma J^T)^-1 Gamma (G - H p G_Z), with (P, p) from `generalised_inverse`."""
     Gamma = jnp.asarray(GAMMA, H.dtype)
     P, p = generalised_inverse(J, H, inverse)
-    Gamma_JT = Gamma @ J.T
+    Gamma_JT = mm(Gamma, J.T)
     W = solve_small(Gamma_JT, Gamma)
-    Hp = H @ p
-    H_t = W @ H @ P
-    C_t = W @ (C - Hp * C[1]) - H_t @ Jd_qd
-    G_t = W @ (G - Hp * G[1])
+    Hp = mm(H, p)
+    H_t = mm(mm(W, H), P)
+    C_t = mm(W, C - Hp * C[1]) - mm(H_t, Jd_qd)
+    G_t = mm(W, G - Hp * G[1])
     return TaskModel(H_t, C_t, G_t, Gamma_JT)
 
 
@@ -259,9 +272,9 @@ def impedance_force(gains: Gains, tm: TaskModel, x, xd, x_d, xd_d, xdd_d):
     """Eq 59: Q~ = H~ M_des^-1 (M_des x~_d'' + K_d e' + K_p e) + C~ + G~, e = x~_d - x~;
     returns Q_act = Gamma J^T Q~ = (F_X, tau_theta, tau_arm)."""
     e, ed = x_d - x, xd_d - xd
-    accel = xdd_d + solve_small(gains.M_des, gains.K_d @ ed + gains.K_p @ e)
-    Q_t = tm.H @ accel + tm.C + tm.G
-    return tm.Gamma_JT @ Q_t
+    accel = xdd_d + solve_small(gains.M_des, mm(gains.K_d, ed) + mm(gains.K_p, e))
+    Q_t = mm(tm.H, accel) + tm.C + tm.G
+    return mm(tm.Gamma_JT, Q_t)
 
 
 def layer1(params: Params, ref: StaticRef, terrain: Terrain, gains: Gains, state: State,
@@ -269,7 +282,7 @@ def layer1(params: Params, ref: StaticRef, terrain: Terrain, gains: Gains, state
     """Q_act (3,) at the measured state, with the kinematics and task it used."""
     kin, H, C, G = controller_model(params, ref, terrain, state.q, state.qd)
     x, J, Jd_qd = task(kin, state.q, state.qd)
-    xd = J @ state.qd[:4]
+    xd = mm(J, state.qd[:4])
     tm = task_model(H, C, G, J, Jd_qd, inverse)
     return impedance_force(gains, tm, x, xd, x_d, xd_d, xdd_d), kin, x, xd
 
@@ -308,8 +321,8 @@ def traction_split(B, F_X, tau_theta, normal_load, split_damping):
     """
     s = normal_load / jnp.sum(normal_load)
     n = jnp.array([1.0, -1.0], B.dtype)
-    b0s, b0n = B[0] @ s, B[0] @ n
-    b1s, b1n = B[1] @ s, B[1] @ n
+    b0s, b0n = mm(B[0], s), mm(B[0], n)
+    b1s, b1n = mm(B[1], s), mm(B[1], n)
     beta = b1n - b1s * b0n / b0s
     r = tau_theta - b1s * F_X / b0s
     delta = beta * r / (beta * beta + split_damping**2)
