@@ -85,7 +85,8 @@ def local_terrain(params: Params, ref: StaticRef, terrain: Terrain, qb):
     # gathered coefficient. The loop carry keeps one x_c per read (local_terrain 2.7x faster,
     # measured at batch 4096 float32).
     def better_contact(_, x_c):
-        return A_x + _strut_length(A_x, A_z, ca, sa, R, (x_c,) + taylor(x_c)) * sa
+        x_new = A_x + _strut_length(A_x, A_z, ca, sa, R, (x_c,) + taylor(x_c)) * sa
+        return x_new.astype(A_x.dtype)  # a float64 terrain under a float32 rover
 
     x_c = jax.lax.fori_loop(0, _CONTACT_READS - 1, better_contact, A_x)
     x_c = jax.lax.stop_gradient(x_c)
