@@ -173,32 +173,20 @@ def init_stats(state0: State) -> ControllerStats:
 def solve_small(A, b):
     """A^-1 b for a small (n, n) A, b (n,) or (n, k): Gauss-Jordan with partial pivoting,
     unrolled. Batched LAPACK calls for 3x3 and 4x4 systems cost more than the arithmetic, on
-    CPU and GPU alike, and they dominate a vmapped control step.
-
-    The pivot search and the row swaps are comparisons and selects over static rows, not a
-    gather: with gathers, each elimination step's row index would depend on the previous
-    step's values, and XLA on CPU, fusing the steps into one kernel, recomputes that chain
-    for every gathered element.
-    """
+    CPU and GPU alike, and they dominate a vmapped control step."""
     n = A.shape[0]
     vec = b.ndim == 1
     M = jnp.concatenate([A, b[:, None] if vec else b], axis=1)
-    rows = [M[r] for r in range(n)]
+    rows = jnp.arange(n)
     for k in range(n):
-        # Partial pivoting: the first row at or below k with the largest |M[r, k]|.
-        piv, best = jnp.asarray(k), jnp.abs(rows[k][k])
-        for r in range(k + 1, n):
-            better = jnp.abs(rows[r][k]) > best
-            piv, best = jnp.where(better, r, piv), jnp.where(better, jnp.abs(rows[r][k]), best)
-        pivot_row = rows[k]
-        for r in range(k + 1, n):
-            pivot_row = jnp.where(piv == r, rows[r], pivot_row)
-        old_k = rows[k]
-        for r in range(k + 1, n):
-            rows[r] = jnp.where(piv == r, old_k, rows[r])
-        pivot_row = pivot_row / pivot_row[k]
-        rows = [pivot_row if r == k else rows[r] - rows[r][k] * pivot_row for r in range(n)]
-    x = jnp.stack(rows)[:, n:]
+        piv = k + jnp.argmax(jnp.abs(M[k:, k]))
+        perm = jnp.where(rows == k, piv, jnp.where(rows == piv, k, rows))
+        M = M[perm]
+        pivot_row = M[k] / M[k, k]
+        factor = jnp.where(rows == k, 0.0, M[:, k])
+        M = M - factor[:, None] * pivot_row[None, :]
+        M = M.at[k].set(pivot_row)
+    x = M[:, n:]
     return x[:, 0] if vec else x
 
 
