@@ -150,8 +150,9 @@ def vecmat(x, A):
 
 def small_matmul(A, B):
     """A @ B for small operands (matrices or vectors) written out term by term (see
-    `matvec`): under vmap one batched 3x4 by 4x4 product ran at 0.8 us a rover, 18% of a
-    closed-loop step, where the same terms fuse with their neighbours."""
+    `matvec`): under vmap one batched 3x4 by 4x4 product ran at 0.8 us a rover, 18% of the
+    kernel time of a closed-loop step on one CPU device, where the same terms fuse with
+    their neighbours."""
     A2 = A if A.ndim == 2 else A[None, :]
     B2 = B if B.ndim == 2 else B[:, None]
     out = sum(A2[:, j:j + 1] * B2[j:j + 1, :] for j in range(A2.shape[1]))

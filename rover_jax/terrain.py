@@ -69,9 +69,10 @@ class TerrainTable:
     """A `Terrain` made ready for many reads (`prepare`): the interpolant's polynomial
     coefficients per grid cell, so one read gathers six numbers and runs Horner's rule.
 
-    x0, dx, mu_scale: as in `Terrain`; coeffs: (6, N - 1) (a batch: leading axes) coefficients a_k of each cell's
-    quintic in s = t - 1/2 (`_cell_coefficients`). Every evaluation function takes either
-    form and gives the same values to rounding; a rollout prepares its terrain once.
+    x0, dx, mu_scale: as in `Terrain`; coeffs: (6, N - 1) coefficients a_k of each cell's
+    quintic in s = t - 1/2 (`_cell_coefficients`); a batch has leading axes. Every evaluation
+    function takes either form and gives the same values to rounding; a rollout prepares its
+    terrain once.
     """
 
     x0: jax.Array
