@@ -149,16 +149,16 @@ def vecmat(x, A):
 
 
 def small_matmul(A, B):
-    """A @ B for small operands (matrices or vectors) written out term by term (see
-    `matvec`): under vmap one batched 3x4 by 4x4 product ran at 0.8 us a rover, 18% of the
-    kernel time of a closed-loop step on one CPU device, where the same terms fuse with
-    their neighbours."""
-    A2 = A if A.ndim == 2 else A[None, :]
-    B2 = B if B.ndim == 2 else B[:, None]
-    out = sum(A2[:, j:j + 1] * B2[j:j + 1, :] for j in range(A2.shape[1]))
+    """A @ B for small matrices or vectors, written out term by term (see `matvec`): under
+    vmap one batched 3x4 by 4x4 product ran at 0.8 us a rover, 18% of the kernel time of a
+    closed-loop step on one CPU device, where the same terms fuse with their neighbours."""
+    if A.ndim == 1 and B.ndim == 1:
+        return sum(A[i] * B[i] for i in range(A.shape[0]))
     if B.ndim == 1:
-        out = out[:, 0]
-    return out[0] if A.ndim == 1 else out
+        return matvec(A, B)
+    if A.ndim == 1:
+        return vecmat(A, B)
+    return sum(A[:, j, None] * B[None, j, :] for j in range(A.shape[1]))
 
 
 def _smooth_positive(x, eps=_LIFTOFF_EPS):

@@ -197,6 +197,10 @@ def _read(terrain: Terrain | TerrainTable, x):
     return t - 0.5, a
 
 
+def _horner(s, a0, a1, a2, a3, a4, a5):
+    return a0 + s * (a1 + s * (a2 + s * (a3 + s * (a4 + s * a5))))
+
+
 def height(terrain: Terrain | TerrainTable, x) -> jax.Array:
     """Ground height h(x) [m] at scalar x [m]: quintic Hermite interpolation on the grid.
 
@@ -206,8 +210,8 @@ def height(terrain: Terrain | TerrainTable, x) -> jax.Array:
     order and gradients their accuracy on sampled terrain. Only the four neighbouring
     heights (or one cell's coefficients) are gathered, so cost does not grow with N.
     """
-    s, (a0, a1, a2, a3, a4, a5) = _read(terrain, x)
-    return a0 + s * (a1 + s * (a2 + s * (a3 + s * (a4 + s * a5))))
+    s, a = _read(terrain, x)
+    return _horner(s, *a)
 
 
 def height_taylor(terrain: Terrain | TerrainTable, x):
@@ -215,7 +219,7 @@ def height_taylor(terrain: Terrain | TerrainTable, x):
     needs to place a wheel and differentiate its position twice without re-reading the grid."""
     n = terrain.mu_scale.shape[-1]
     s, (a0, a1, a2, a3, a4, a5) = _read(terrain, x)
-    value = a0 + s * (a1 + s * (a2 + s * (a3 + s * (a4 + s * a5))))
+    value = _horner(s, a0, a1, a2, a3, a4, a5)
     d1 = a1 + s * (2.0 * a2 + s * (3.0 * a3 + s * (4.0 * a4 + s * (5.0 * a5))))
     d2 = 2.0 * a2 + s * (6.0 * a3 + s * (12.0 * a4 + s * (20.0 * a5)))
     # Outside the grid the profile is the constant edge height.
