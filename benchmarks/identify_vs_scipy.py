@@ -67,9 +67,10 @@ def main(argv=None) -> int:
                     help="run our fit once (no warm rerun; compile time not separated)")
     args = ap.parse_args(argv)
 
-    from rover_jax.devices import expose_cpu_cores
+    from rover_jax.devices import expose_cpu_cores, prefer_fast_compile
 
     expose_cpu_cores()  # one CPU device per core, as `rover-jax identify` runs
+    prefer_fast_compile()  # the compiler preset every command uses
     import jax
 
     jax.config.update("jax_enable_x64", True)

@@ -121,9 +121,10 @@ def main(argv=None) -> int:
     if run is None:
         parser.print_help(sys.stderr)
         return 2
-    if args.command in BATCH_COMMANDS:
-        from .devices import expose_cpu_cores
+    from .devices import expose_cpu_cores, prefer_fast_compile
 
+    prefer_fast_compile()
+    if args.command in BATCH_COMMANDS:
         expose_cpu_cores()
     bad_input = _bad_input_errors()
     enable_compilation_cache()

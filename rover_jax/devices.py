@@ -10,6 +10,11 @@ commands (bench, identify, tune, sweep, montecarlo). ROVER_JAX_CPU_DEVICES=N cho
 count (1 turns it off); an XLA_FLAGS that already sets the count wins. GPU runs are
 unaffected: the flag only concerns the host platform, and meshes are built over
 `jax.local_devices()` of the default backend.
+
+`prefer_fast_compile` asks XLA's CPU compiler for its FAST_COMPILE preset
+(`--xla_cpu_opt_preset`), which every command sets: on this 2-core machine it compiled the
+reverse-mode gradient of a 200-step rollout in 25-27 s instead of 33 s and ran it no slower,
+and the rollouts ran as fast (`rover-jax bench`, alternating runs; README).
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 _FLAG = "--xla_force_host_platform_device_count"
+_PRESET_FLAG = "--xla_cpu_opt_preset"
 
 
 def cpu_core_count() -> int:
@@ -52,6 +58,30 @@ def expose_cpu_cores() -> int:
         return 1
     os.environ["XLA_FLAGS"] = f"{flags} {_FLAG}={n}".strip()
     return n
+
+
+def _knows_preset_flag() -> bool:
+    """Whether the installed jaxlib's XLA has `--xla_cpu_opt_preset` (checked on 0.10.2; an
+    unknown flag in XLA_FLAGS aborts the process, so older versions are left alone)."""
+    try:
+        from importlib.metadata import version
+
+        major, minor = (int(v) for v in version("jaxlib").split(".")[:2])
+    except Exception:  # noqa: BLE001 - no metadata, odd version string: do not risk it
+        return False
+    return (major, minor) >= (0, 10)
+
+
+def prefer_fast_compile() -> bool:
+    """Ask XLA's CPU compiler for its FAST_COMPILE optimisation preset (see the module doc).
+    Returns whether it was asked for. Does nothing when XLA_FLAGS already names a preset,
+    when ROVER_JAX_FAST_COMPILE=0, or once JAX has initialised its backends."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if (_PRESET_FLAG in flags or os.environ.get("ROVER_JAX_FAST_COMPILE", "1") == "0"
+            or not _knows_preset_flag() or _backends_started()):
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} {_PRESET_FLAG}=FAST_COMPILE".strip()
+    return True
 
 
 def batch_mesh(devices=None) -> Mesh:

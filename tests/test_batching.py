@@ -139,3 +139,34 @@ def test_no_device_flag_once_jax_has_started(monkeypatch):
     monkeypatch.setenv("ROVER_JAX_CPU_DEVICES", "3")
     assert expose_cpu_cores() == 1
     assert "XLA_FLAGS" not in os.environ  # nothing leaks into subprocesses
+
+
+def _preset_in_subprocess(env_extra):
+    """(asked, XLA_FLAGS seen by the backend, a jitted value) in a fresh interpreter."""
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "ROVER_JAX_FAST_COMPILE")}
+    env.update(env_extra, JAX_PLATFORMS="cpu")
+    code = ("import os\n"
+            "from rover_jax.devices import prefer_fast_compile\n"
+            "asked = prefer_fast_compile()\n"
+            "import jax, jax.numpy as jnp\n"
+            "v = float(jax.jit(lambda x: jnp.sin(x) * 2.0)(jnp.float32(0.5)))\n"
+            "print(asked, repr(os.environ.get('XLA_FLAGS', '')), v)\n")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True)
+    asked, flags, value = out.stdout.split()
+    return asked == "True", flags.strip("'"), float(value)
+
+
+def test_commands_ask_for_the_fast_compile_preset_unless_told_otherwise():
+    # The preset is set, and this XLA accepts it (an unknown flag would abort the process).
+    asked, flags, value = _preset_in_subprocess({})
+    assert asked and "--xla_cpu_opt_preset=FAST_COMPILE" in flags
+    assert abs(value - 2.0 * np.sin(0.5)) < 1e-6
+    # A preset the user already chose wins; ROVER_JAX_FAST_COMPILE=0 turns it off.
+    asked, flags, _ = _preset_in_subprocess({"XLA_FLAGS": "--xla_cpu_opt_preset=FAST_RUNTIME"})
+    assert not asked and flags == "--xla_cpu_opt_preset=FAST_RUNTIME"
+    asked, flags, _ = _preset_in_subprocess({"ROVER_JAX_FAST_COMPILE": "0"})
+    assert not asked and "opt_preset" not in flags
