@@ -106,21 +106,26 @@ def test_float32_agrees_with_float64():
     assert err < 2e-5  # measured 2.6e-7 over 50 IMEX steps; float32 epsilon is 6e-8
 
 
-def _devices_in_subprocess(env_extra):
-    import os
+def _python_in_subprocess(code, env_extra, drop=("XLA_FLAGS", "ROVER_JAX_CPU_DEVICES",
+                                                   "ROVER_JAX_FAST_COMPILE")):
+    """stdout of `code` in a fresh interpreter (JAX not started), with the variables in
+    `drop` removed from this process's environment and env_extra added."""
     import subprocess
     import sys
 
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "ROVER_JAX_CPU_DEVICES")}
+    env = {k: v for k, v in os.environ.items() if k not in drop}
     env.update(env_extra, JAX_PLATFORMS="cpu")
+    return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                          check=True).stdout
+
+
+def _devices_in_subprocess(env_extra):
     code = ("from rover_jax.devices import expose_cpu_cores, shard_if_divisible\n"
             "n = expose_cpu_cores()\n"
             "import jax, jax.numpy as jnp\n"
             "x = shard_if_divisible(jnp.arange(6.0), 6)\n"
             "print(n, len(jax.devices()), len(x.sharding.device_set))\n")
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                         check=True)
-    return [int(v) for v in out.stdout.split()]
+    return [int(v) for v in _python_in_subprocess(code, env_extra).split()]
 
 
 def test_batch_commands_get_one_cpu_device_per_core_when_asked():
@@ -143,20 +148,13 @@ def test_no_device_flag_once_jax_has_started(monkeypatch):
 
 def _preset_in_subprocess(env_extra):
     """(asked, XLA_FLAGS seen by the backend, a jitted value) in a fresh interpreter."""
-    import subprocess
-    import sys
-
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "ROVER_JAX_FAST_COMPILE")}
-    env.update(env_extra, JAX_PLATFORMS="cpu")
     code = ("import os\n"
             "from rover_jax.devices import prefer_fast_compile\n"
             "asked = prefer_fast_compile()\n"
             "import jax, jax.numpy as jnp\n"
             "v = float(jax.jit(lambda x: jnp.sin(x) * 2.0)(jnp.float32(0.5)))\n"
             "print(asked, repr(os.environ.get('XLA_FLAGS', '')), v)\n")
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                         check=True)
-    asked, flags, value = out.stdout.split()
+    asked, flags, value = _python_in_subprocess(code, env_extra).split()
     return asked == "True", flags.strip("'"), float(value)
 
 
