@@ -23,7 +23,7 @@ import numpy as np
 _GAMMA = 1.0 - 2.0**-0.5
 _DELTA = 1.0 - 1.0 / (2.0 * _GAMMA)
 NEWTON_ITERATIONS = 12
-_COUPLING_SWEEPS = 3
+_COUPLING_SWEEPS = 2
 _SWEEP_ITERATIONS = 4
 _CONTACT_READS = 3
 _LIFTOFF_EPS = 1.0
@@ -421,10 +421,15 @@ def imex_step(p: dict, ref, terrain: NpTerrain, command, q, qd, dt):
     kin1 = kinematics(p, ref, terrain, q, qd)
     Lc1 = np.linalg.cholesky(mass_matrix(p, kin1))
     a1 = _slow_acceleration(p, kin1, Lc1, tau_arm)
+    R = np.array([p["R_F"], p["R_R"]])
+    F1 = tyre_traction(p, kin1, w_n)
+    Q1 = F1 @ kin1.jac[[4, 6]]
+    Q1[2] += np.sum(R * F1)
+    r1 = _cho_solve(Lc1, Q1)  # stage 2's first guess of its reaction acceleration
     dq1 = qd
     q2 = q + h * dq1
     w2, g2, qbd2, kin2, Lc2, r2 = _implicit_stage(p, ref, terrain, command, q2, qbd_n + h * a1,
-                                                  w_n, h, w_n, np.zeros(4))
+                                                  w_n, h, w_n, r1)
     a2 = _slow_acceleration(p, kin2, Lc2, tau_arm)
     dq2 = np.concatenate([qbd2, w2])
     q3 = q + dt * (_DELTA * dq1 + (1.0 - _DELTA) * dq2)

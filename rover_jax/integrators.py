@@ -13,7 +13,7 @@ L-stable and stiffly accurate, so the fast mode is damped in one step instead of
 Positions, chassis and arm rates are explicit; the two wheel spin rates are implicit, each
 solved by a safeguarded scalar Newton iteration whose bracket comes from |F_x| <= mu F_z.
 Per step: three kinematics evaluations, three 4x4 Cholesky factorisations, four scalar
-solves per wheel.
+solves per wheel (two coupling sweeps in each implicit stage).
 
 Gradients of the implicit solve use the implicit function theorem rather than the Newton
 loop: the loop runs on stop-gradient inputs and one differentiable Newton step from its
@@ -34,7 +34,7 @@ from .tyre import longitudinal_force
 _GAMMA = 1.0 - 2.0**-0.5
 _DELTA = 1.0 - 1.0 / (2.0 * _GAMMA)
 NEWTON_ITERATIONS = 12
-_COUPLING_SWEEPS = 3
+_COUPLING_SWEEPS = 2
 _SWEEP_ITERATIONS = 4
 # Stages 2-3 and the coupling sweeps are traced once (a scan / fori_loop) but unrolled when
 # lowered: XLA on CPU then fuses across them instead of copying the loop carry (the
@@ -130,8 +130,15 @@ def _implicit_stage(params, ref, terrain, law, command, q, qbd_explicit, base, h
     R_i F_xi of motor reaction) and the motors' reaction J_wi omega_i' on the chassis.
 
     The two are coupled through the tread speed, with contraction factor about
-    h (dF_x/dV) / m, 0.007 at 1 m/s and 0.13 at standstill for dt = 1 ms: three block
-    Gauss-Seidel sweeps, each an exact scalar solve per wheel, converge it.
+    h (dF_x/dV) / m, 0.007 at 1 m/s and 0.13 at standstill for dt = 1 ms: block Gauss-Seidel
+    sweeps, each an exact scalar solve per wheel, converge it. The sweeps start from
+    react_guess: for stage 3 stage 2's reaction, for stage 2 the reaction of the tractions at
+    the step's start, so the first sweep is already off by only what the reaction changes
+    over h, and two sweeps suffice. Measured (float64, 1 ms, against 6 sweeps and against
+    dt = 25 us): on a 3 s open-loop run on a sine terrain, two sweeps from these guesses
+    leave 8e-6 of relative error where 1 ms itself leaves 1.2e-5, while three sweeps from a
+    zero stage-2 guess (the earlier scheme) left 2.2e-5 and two 2.5e-4; on the stiff
+    force-loop case from rest, 8e-9 (three from zero: 1.1e-7).
     Returns (omega, omega', qbd, kin, Cholesky factor of M, reaction acceleration).
     """
     qbd = qbd_explicit + h * react_guess
@@ -186,7 +193,14 @@ def imex_step(params, ref, terrain, law, command, state: State, dt, classic: boo
 
     # Stage 1: explicit evaluation at the old state.
     kin1 = model.kinematics(params, ref, terrain, q, qd)
-    a1 = _slow_acceleration(params, kin1, model.cholesky4(model.mass_matrix(params, kin1)), tau_arm)
+    Lc1 = model.cholesky4(model.mass_matrix(params, kin1))
+    a1 = _slow_acceleration(params, kin1, Lc1, tau_arm)
+    # First guess of stage 2's reaction acceleration: that of the tractions at the old state
+    # (with no spin acceleration). Its error is what changes over h, not the whole reaction,
+    # so two sweeps converge the coupling (see `_implicit_stage`).
+    F1 = model.tyre_traction(params, kin1, w_n, classic)
+    r1 = model.cho_solve4(Lc1, model.traction_forces(kin1, F1)
+                          + model.motor_forces(model.radii(params) * F1, jnp.zeros_like(F1[0])))
     dq1 = qd
 
     # Stages 2 and 3 have one structure; a two-iteration scan traces it once (half the
@@ -209,7 +223,7 @@ def imex_step(params, ref, terrain, law, command, state: State, dt, classic: boo
         return (dq_i, a_i, r_i, g_i, w_i), (q_i, dq_i)
 
     zero4 = jnp.zeros_like(qbd_n)
-    init = (jnp.zeros_like(qd), zero4, zero4, jnp.zeros_like(w_n), w_n)
+    init = (jnp.zeros_like(qd), zero4, r1, jnp.zeros_like(w_n), w_n)
     _, (qs, dqs) = jax.lax.scan(stage, init, coeffs, unroll=_UNROLL_STAGES)
     # Stage 3 is the new state (both tableaus are stiffly accurate).
     return State(qs[1], dqs[1])
