@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import rover_jax
+from rover_jax import integrators
 from rover_jax.actuators import ForceLoop, OpenLoop
 
 from _scenarios import (FLAT, P, REF, SINE, arm_pd_policy, make_integrator, parabola,
@@ -41,10 +42,13 @@ def convergence():
                                 _conv_commands(), interval, n_sub)
         return np.asarray(state_vector(s))
 
-    def order(scheme, terrain_name, subs):
+    def reference(terrain_name):
         if terrain_name not in refs:  # RK4 at dt = 6.25e-6, shared by both schemes
             refs[terrain_name] = final("rk4", terrain_name, 8000)
-        ref = refs[terrain_name]
+        return refs[terrain_name]
+
+    def order(scheme, terrain_name, subs):
+        ref = reference(terrain_name)
         dts = np.array([CONV_T / CONV_INTERVALS / n for n in subs])
         # Relative to each component's scale, so positions, angles and spin rates weigh alike.
         scale = np.maximum(np.abs(ref), 1.0)
@@ -56,6 +60,7 @@ def convergence():
         print(f"\n{scheme} on {terrain_name}: dt {dts} errors {errs} slope {slope:.2f}")
         return slope, errs
 
+    order.final, order.reference = final, reference
     return order
 
 
@@ -88,6 +93,28 @@ def test_convergence_order_holds_on_sampled_sine_terrain(convergence):
     slope_rk4, _ = convergence("rk4", "sine", (125, 250, 500, 1000))
     slope_imex, _ = convergence("imex", "sine", IMEX_SUBS)
     assert slope_rk4 >= 3.5 and 1.7 <= slope_imex <= 2.5
+
+
+def test_coupling_sweeps_converge_the_stage_below_the_step_error(convergence, monkeypatch):
+    """The implicit stages' Gauss-Seidel sweeps (spin rates against chassis rates) are
+    converged well enough that the 1 ms result is the scheme's own: against eight sweeps it
+    moves by under half of what the step itself leaves against the reference. This caught
+    the earlier start of stage 2 from a zero reaction: its three sweeps left 1.05e-5 of
+    coupling error against 3.6e-6 of step error (2.9x); from the tractions' reaction at the
+    step's start two sweeps leave 7.9e-7 (0.22x)."""
+    n_sub = 50  # dt = 1 ms
+    default = convergence.final("imex", "sine", n_sub)
+    ref = convergence.reference("sine")
+    monkeypatch.setattr(integrators, "_COUPLING_SWEEPS", 8)
+    converged = np.asarray(state_vector(make_integrator("imex", OpenLoop())(
+        P, SINE, rover_jax.initial_state(P, 1.0), _conv_commands(), CONV_T / CONV_INTERVALS,
+        n_sub)))
+    scale = np.maximum(np.abs(ref), 1.0)
+    step_error = np.max(np.abs(converged - ref) / scale)
+    coupling_error = np.max(np.abs(default - converged) / scale)
+    print(f"\nstep error {step_error:.3g}, coupling error {coupling_error:.3g}")
+    assert step_error > 1e-7  # the comparison means something: 1 ms leaves a visible error
+    assert coupling_error < 0.5 * step_error
 
 
 # --------------------------------------------------------------------------------------------
