@@ -223,6 +223,7 @@ def imex_step(params, ref, terrain, law, command, state: State, dt, classic: boo
         return (dq_i, a_i, r_i, g_i, w_i), (q_i, dq_i)
 
     zero4 = jnp.zeros_like(qbd_n)
+    # r_prev enters stage 2 only as its sweeps' first guess: its coefficient c3 there is 0.
     init = (jnp.zeros_like(qd), zero4, r1, jnp.zeros_like(w_n), w_n)
     _, (qs, dqs) = jax.lax.scan(stage, init, coeffs, unroll=_UNROLL_STAGES)
     # Stage 3 is the new state (both tableaus are stiffly accurate).
