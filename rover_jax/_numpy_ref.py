@@ -381,9 +381,15 @@ def solve_spin(p, kin: Kin, command, base, h, guess, iterations=NEWTON_ITERATION
     return w - r / dr
 
 
-def _implicit_stage(p, ref, terrain, command, q, qbd_explicit, base, h, guess, react_guess):
+def _spin_dependent_forces(p, kin: Kin, F, spin_acc):
     R = np.array([p["R_F"], p["R_R"]])
     J_w = np.array([p["J_wF"], p["J_wR"]])
+    Q = F @ kin.jac[[4, 6]]
+    Q[2] += np.sum(R * F) + np.sum(J_w * spin_acc)
+    return Q
+
+
+def _implicit_stage(p, ref, terrain, command, q, qbd_explicit, base, h, guess, react_guess):
     qbd = qbd_explicit + h * react_guess
     kin = kinematics(p, ref, terrain, q, np.concatenate([qbd, guess]))
     Lc = np.linalg.cholesky(mass_matrix(p, kin))
@@ -394,9 +400,7 @@ def _implicit_stage(p, ref, terrain, command, q, qbd_explicit, base, h, guess, r
         omega = solve_spin(p, kin, command, base, h, omega, iterations)
         spin_acc = (omega - base) / h
         F = tyre_traction(p, kin, omega)
-        Q = F @ kin.jac[[4, 6]]
-        Q[2] += np.sum(R * F) + np.sum(J_w * spin_acc)
-        react = _cho_solve(Lc, Q)
+        react = _cho_solve(Lc, _spin_dependent_forces(p, kin, F, spin_acc))
         qbd = qbd_explicit + h * react
         kin = with_rates(p, ref, kin, q, qbd)
     return omega, spin_acc, qbd, kin, Lc, react
@@ -421,11 +425,8 @@ def imex_step(p: dict, ref, terrain: NpTerrain, command, q, qd, dt):
     kin1 = kinematics(p, ref, terrain, q, qd)
     Lc1 = np.linalg.cholesky(mass_matrix(p, kin1))
     a1 = _slow_acceleration(p, kin1, Lc1, tau_arm)
-    R = np.array([p["R_F"], p["R_R"]])
-    F1 = tyre_traction(p, kin1, w_n)
-    Q1 = F1 @ kin1.jac[[4, 6]]
-    Q1[2] += np.sum(R * F1)
-    r1 = _cho_solve(Lc1, Q1)  # stage 2's first guess of its reaction acceleration
+    # stage 2's first guess of its reaction acceleration
+    r1 = _cho_solve(Lc1, _spin_dependent_forces(p, kin1, tyre_traction(p, kin1, w_n), np.zeros(2)))
     dq1 = qd
     q2 = q + h * dq1
     w2, g2, qbd2, kin2, Lc2, r2 = _implicit_stage(p, ref, terrain, command, q2, qbd_n + h * a1,

@@ -150,10 +150,7 @@ def _implicit_stage(params, ref, terrain, law, command, q, qbd_explicit, base, h
         omega = solve_spin(params, kin, law, command, base, h, omega, classic, iterations)
         spin_acc = (omega - base) / h
         F = model.tyre_traction(params, kin, omega, classic)
-        Q = (model.traction_forces(kin, F)
-             + model.motor_forces(model.radii(params) * F, jnp.zeros_like(F[0]))
-             + model.spin_reaction_force(params, spin_acc))
-        react = model.cho_solve4(Lc, Q)
+        react = model.cho_solve4(Lc, _spin_dependent_forces(params, kin, F, spin_acc))
         kin = model.with_rates(params, ref, kin, q, qbd_explicit + h * react)
         return omega, spin_acc, react, kin
 
@@ -165,6 +162,15 @@ def _implicit_stage(params, ref, terrain, law, command, q, qbd_explicit, base, h
                               unroll=_UNROLL_SWEEPS)
     omega, spin_acc, react, kin = carry
     return omega, spin_acc, qbd_explicit + h * react, kin, Lc, react
+
+
+def _spin_dependent_forces(params, kin, traction, spin_acc):
+    """(4,) generalised force on q_b of everything that depends on the spin rates: the tyre
+    tractions through the wheel centres and as motor reaction R_i F_xi, and the motors'
+    reaction J_wi omega_i'."""
+    return (model.traction_forces(kin, traction)
+            + model.motor_forces(model.radii(params) * traction, jnp.zeros_like(traction[0]))
+            + model.spin_reaction_force(params, spin_acc))
 
 
 def _slow_acceleration(params, kin, Lc, tau_arm):
@@ -199,8 +205,7 @@ def imex_step(params, ref, terrain, law, command, state: State, dt, classic: boo
     # (with no spin acceleration). Its error is what changes over h, not the whole reaction,
     # so two sweeps converge the coupling (see `_implicit_stage`).
     F1 = model.tyre_traction(params, kin1, w_n, classic)
-    r1 = model.cho_solve4(Lc1, model.traction_forces(kin1, F1)
-                          + model.motor_forces(model.radii(params) * F1, jnp.zeros_like(F1[0])))
+    r1 = model.cho_solve4(Lc1, _spin_dependent_forces(params, kin1, F1, jnp.zeros_like(w_n)))
     dq1 = qd
 
     # Stages 2 and 3 have one structure; a two-iteration scan traces it once (half the
