@@ -5,6 +5,7 @@ import time
 from functools import partial
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -202,3 +203,42 @@ def test_estimator_loop_chatters():
     res = jax.jit(lambda g: C.closed_loop_rollout(PARAMS, g, FLAT, traj, 0.1, 1e-3, config=cfg))(
         C.paper_gains())
     assert float(res.stats.torque_saturations.min()) > 0.8 * 100
+
+
+def _primitives(jaxpr):
+    """Names of every primitive in a closed jaxpr, nested ones included."""
+    names = set()
+    for eqn in jaxpr.eqns:
+        names.add(eqn.primitive.name)
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            names |= _primitives(sub)
+    return names
+
+
+@pytest.mark.parametrize("n", [3, 4])
+def test_solve_small_pivots_and_its_reverse_mode_is_elementwise(n):
+    """solve_small equals LAPACK's solve on systems that need row swaps (zero and tiny
+    leading pivots, float64), its gradient equals that of jnp.linalg.solve, and its reverse
+    mode has no scatter: the row swaps are selections (a permutation gather's transpose is
+    a scatter-add, a slow unfused kernel on CPU)."""
+    rng = np.random.default_rng(n)
+    for k in range(20):
+        A = rng.normal(size=(n, n))
+        A[0, 0] = 0.0 if k % 2 else 1e-12  # forces a swap at the first column
+        A[1, 1] = 0.0
+        b = rng.normal(size=(n,))
+        Aj, bj = jnp.asarray(A), jnp.asarray(b)
+        np.testing.assert_allclose(C.solve_small(Aj, bj), np.linalg.solve(A, b),
+                                   rtol=1e-9, atol=1e-9)
+        loss = lambda A_, b_, f: jnp.sum(jnp.sin(f(A_, b_)))
+        got = jax.grad(loss, argnums=(0, 1))(Aj, bj, C.solve_small)
+        want = jax.grad(loss, argnums=(0, 1))(Aj, bj, jnp.linalg.solve)
+        for g, w in zip(got, want):
+            np.testing.assert_allclose(g, w, rtol=1e-7, atol=1e-9)
+    B = jnp.asarray(rng.normal(size=(n, 2)))
+    np.testing.assert_allclose(C.solve_small(Aj, B), np.linalg.solve(A, np.asarray(B)),
+                               rtol=1e-9, atol=1e-9)
+    grad_jaxpr = jax.make_jaxpr(jax.vmap(jax.grad(lambda A_, b_: jnp.sum(C.solve_small(A_, b_)))))(
+        jnp.stack([Aj, Aj]), jnp.stack([bj, bj]))
+    prims = _primitives(grad_jaxpr.jaxpr)
+    assert not {"scatter", "scatter-add", "gather"} & prims, prims
