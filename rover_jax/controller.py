@@ -183,7 +183,9 @@ def solve_small(A, b):
         # is elementwise too, where a gather's is a scatter.
         piv = k + jnp.argmax(jnp.abs(M[k:, k]))
         at_k, at_piv = (rows == k)[:, None], (rows == piv)[:, None]
-        row_piv = jnp.sum(jnp.where(at_piv, M, 0.0), axis=0)
+        row_piv = M[k]
+        for r in range(k + 1, n):
+            row_piv = jnp.where(piv == r, M[r], row_piv)
         M = jnp.where(at_k, row_piv, jnp.where(at_piv, M[k], M))
         pivot_row = M[k] / M[k, k]
         factor = jnp.where(rows == k, 0.0, M[:, k])

@@ -137,31 +137,28 @@ def strut_lengths_and_points(params: Params, ref: StaticRef, local, qb):
 
 
 def matvec(A, x):
-    """A @ x as a broadcast product and a sum over the last axis: under vmap XLA's CPU backend
-    turns a batch of tiny matrix products into batched dot calls that do not fuse with their
-    neighbours (the mass matrix's einsum alone took 11% of a step), whereas products and
-    reductions fuse; and unlike a term-by-term sum over slices, the reverse mode of this form
-    has no slice cotangents (one zero-padded array per term)."""
-    return jnp.sum(A * x, axis=-1)
+    """A @ x written out term by term: under vmap XLA's CPU backend turns a batch of tiny
+    matrix products into batched dot calls that do not fuse with their neighbours (the mass
+    matrix's einsum alone took 11% of a step); elementwise terms fuse."""
+    return sum(A[..., j] * x[j] for j in range(x.shape[0]))
 
 
 def vecmat(x, A):
-    """x @ A as a broadcast product and a sum over the first axis (see `matvec`)."""
-    return jnp.sum(x.reshape(x.shape + (1,) * (A.ndim - 1)) * A, axis=0)
+    """x @ A written out term by term (see `matvec`)."""
+    return sum(x[i] * A[i] for i in range(x.shape[0]))
 
 
 def small_matmul(A, B):
-    """A @ B for small matrices or vectors, as broadcast products and sums (see `matvec`):
-    under vmap one batched 3x4 by 4x4 product ran at 0.8 us a rover, 18% of the kernel time
-    of a closed-loop step on one CPU device, where products and sums fuse with their
-    neighbours."""
+    """A @ B for small matrices or vectors, written out term by term (see `matvec`): under
+    vmap one batched 3x4 by 4x4 product ran at 0.8 us a rover, 18% of the kernel time of a
+    closed-loop step on one CPU device, where the same terms fuse with their neighbours."""
     if A.ndim == 1 and B.ndim == 1:
-        return jnp.sum(A * B)
+        return sum(A[i] * B[i] for i in range(A.shape[0]))
     if B.ndim == 1:
         return matvec(A, B)
     if A.ndim == 1:
         return vecmat(A, B)
-    return jnp.sum(A[:, :, None] * B[None, :, :], axis=1)
+    return sum(A[:, j, None] * B[None, j, :] for j in range(A.shape[1]))
 
 
 def _smooth_positive(x, eps=_LIFTOFF_EPS):
@@ -317,9 +314,9 @@ def _body_masses(params: Params):
 def mass_matrix(params: Params, kin: Kinematics):
     """(4, 4) mass matrix of q_b = (X, Z, theta, psi), wheel masses included."""
     m = _body_masses(params)
-    # Term by term: as a product and a sum over the point coordinates, XLA's CPU backend
-    # recognises a batched matrix product and calls a library kernel (a "ynn" fusion) of
-    # 66 us per batch of 32 rovers, 10% of a closed-loop step; the terms fuse.
+    # Term by term: written as a product and a sum over the point coordinates, XLA's CPU
+    # backend recognises a batched matrix product and calls a library kernel (a "ynn"
+    # fusion) of 66 us per batch of 32 rovers, 10% of a closed-loop step.
     Jp = kin.jac[:8].reshape(4, 2, 4)
     M = sum(m[k] * Jp[k, i][:, None] * Jp[k, i][None, :] for k in range(4) for i in range(2))
     e_theta = jnp.array([0.0, 0.0, 1.0, 0.0], dtype=M.dtype)
@@ -330,8 +327,9 @@ def mass_matrix(params: Params, kin: Kinematics):
 def bias_forces(params: Params, kin: Kinematics):
     """(4,) Coriolis/centripetal terms plus gravity: sum_k m_k J_k^T (kappa_k + g e_z)."""
     m = _body_masses(params)
-    acc = kin.kappa[:8] + jnp.tile(jnp.stack([jnp.zeros_like(params.g), params.g]), 4)
-    return jnp.sum(jnp.repeat(m, 2) * acc * kin.jac[:8].T, axis=-1)
+    Jp = kin.jac[:8].reshape(4, 2, 4)
+    acc = kin.kappa[:8].reshape(4, 2) + jnp.stack([jnp.zeros_like(params.g), params.g])
+    return sum(m[k] * acc[k, i] * Jp[k, i] for k in range(4) for i in range(2))
 
 
 def strut_forces(kin: Kinematics):

@@ -69,10 +69,8 @@ class TerrainTable:
     """A `Terrain` made ready for many reads (`prepare`): the interpolant's polynomial
     coefficients per grid cell, so one read gathers six numbers and runs Horner's rule.
 
-    x0, dx, mu_scale: as in `Terrain`; coeffs: (N - 1, 6) coefficients a_k of each cell's
-    quintic in s = t - 1/2 (`_cell_coefficients`), one row per cell so that a read is one
-    gather (six gathers, one per coefficient, were 40 of the 67 gathers of a closed-loop
-    step); a batch has leading axes. Every evaluation
+    x0, dx, mu_scale: as in `Terrain`; coeffs: (6, N - 1) coefficients a_k of each cell's
+    quintic in s = t - 1/2 (`_cell_coefficients`); a batch has leading axes. Every evaluation
     function takes either form and gives the same values to rounding; a rollout prepares its
     terrain once.
     """
@@ -132,7 +130,7 @@ def prepare(terrain: Terrain | TerrainTable) -> TerrainTable:
         return terrain
     n = terrain.heights.shape[-1]
     i = jnp.arange(n - 1)
-    coeffs = jnp.stack(_cell_coefficients(*_node_data(terrain.heights, i)), axis=-1)
+    coeffs = jnp.stack(_cell_coefficients(*_node_data(terrain.heights, i)), axis=-2)
     return TerrainTable(terrain.x0, terrain.dx, coeffs, terrain.mu_scale)
 
 
@@ -193,8 +191,7 @@ def _read(terrain: Terrain | TerrainTable, x):
     """Centred coordinate s and the six coefficients of the cell of x."""
     i, t = _cell(terrain, x)
     if isinstance(terrain, TerrainTable):
-        row = terrain.coeffs[..., i, :]
-        a = tuple(row[..., k] for k in range(6))
+        a = tuple(terrain.coeffs[k][i] for k in range(6))
     else:
         a = _cell_coefficients(*_node_data(terrain.heights, i))
     return t - 0.5, a
