@@ -179,17 +179,13 @@ def solve_small(A, b):
     M = jnp.concatenate([A, b[:, None] if vec else b], axis=1)
     rows = jnp.arange(n)
     for k in range(n):
-        # Row swaps as selections rather than a gather by a permutation: their reverse mode
-        # is elementwise too, where a gather's is a scatter.
         piv = k + jnp.argmax(jnp.abs(M[k:, k]))
-        at_k, at_piv = (rows == k)[:, None], (rows == piv)[:, None]
-        row_piv = M[k]
-        for r in range(k + 1, n):
-            row_piv = jnp.where(piv == r, M[r], row_piv)
-        M = jnp.where(at_k, row_piv, jnp.where(at_piv, M[k], M))
+        perm = jnp.where(rows == k, piv, jnp.where(rows == piv, k, rows))
+        M = M[perm]
         pivot_row = M[k] / M[k, k]
         factor = jnp.where(rows == k, 0.0, M[:, k])
-        M = jnp.where(at_k, pivot_row, M - factor[:, None] * pivot_row[None, :])
+        M = M - factor[:, None] * pivot_row[None, :]
+        M = M.at[k].set(pivot_row)
     x = M[:, n:]
     return x[:, 0] if vec else x
 
@@ -290,7 +286,7 @@ def traction_matrix(params: Params, kin: model.Kinematics):
                       + model.motor_forces(model.radii(params)[i] * jnp.eye(2, dtype=kin.jac.dtype)[i],
                                            jnp.zeros((), kin.jac.dtype))
                       for i in range(2)], axis=1)
-    return cols[0:3:2]
+    return cols[jnp.array([0, 2])]
 
 
 def condition_number(B):

@@ -215,7 +215,7 @@ def _kappa(kin: Kinematics, qbd):
     l = kin.pos[8:10]
     k_Ax, k_Az = -c * ca * thd**2, -c * sa * thd**2
     ld = matvec(kin.jac[8:10], qbd)
-    Wd_x = matvec(kin.jac[4:7:2], qbd)
+    Wd_x = matvec(kin.jac[jnp.array([4, 6])], qbd)
     k_l = ((k_Az - h1 * k_Ax + 2 * ld * thd * (sa - h1 * ca) - h2 * Wd_x**2) / D
            + l * thd**2)
     k_Wx = k_Ax + k_l * sa + 2 * ld * ca * thd - l * sa * thd**2
@@ -314,9 +314,6 @@ def _body_masses(params: Params):
 def mass_matrix(params: Params, kin: Kinematics):
     """(4, 4) mass matrix of q_b = (X, Z, theta, psi), wheel masses included."""
     m = _body_masses(params)
-    # Term by term: written as a product and a sum over the point coordinates, XLA's CPU
-    # backend recognises a batched matrix product and calls a library kernel (a "ynn"
-    # fusion) of 66 us per batch of 32 rovers, 10% of a closed-loop step.
     Jp = kin.jac[:8].reshape(4, 2, 4)
     M = sum(m[k] * Jp[k, i][:, None] * Jp[k, i][None, :] for k in range(4) for i in range(2))
     e_theta = jnp.array([0.0, 0.0, 1.0, 0.0], dtype=M.dtype)
@@ -339,7 +336,7 @@ def strut_forces(kin: Kinematics):
 
 def traction_forces(kin: Kinematics, traction):
     """(4,) generalised force of the tyre tractions on q_b through the wheel centres."""
-    return vecmat(traction, kin.jac[4:7:2])
+    return vecmat(traction, kin.jac[jnp.array([4, 6])])
 
 
 def motor_forces(torques, tau_arm):
