@@ -70,7 +70,7 @@ def main(argv=None) -> int:
     from rover_jax.devices import expose_cpu_cores, prefer_fast_compile
 
     expose_cpu_cores()  # one CPU device per core, as `rover-jax identify` runs
-    prefer_fast_compile()  # the compiler preset every command uses
+    prefer_fast_compile(compile_bound=True)  # the compiler settings of `rover-jax identify`
     import jax
 
     jax.config.update("jax_enable_x64", True)

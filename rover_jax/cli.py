@@ -17,6 +17,10 @@ import traceback
 # Commands whose work is a batch of rollouts (identify: its segments): they get one CPU
 # device per core (`rover_jax.devices`), asked for before JAX starts.
 BATCH_COMMANDS = ("bench", "identify", "tune", "sweep", "montecarlo")
+# Commands whose time is mostly compilation (a few rollouts, or identify's residual and
+# Jacobian programs): they ask XLA for its faster-compiling loop emitters
+# (`rover_jax.devices.prefer_fast_compile`).
+COMPILE_BOUND_COMMANDS = ("identify", "simulate", "reproduce")
 
 # Subcommand modules, in the order they appear in --help.
 SUBCOMMAND_MODULES = (
@@ -123,7 +127,7 @@ def main(argv=None) -> int:
         return 2
     from .devices import expose_cpu_cores, prefer_fast_compile
 
-    prefer_fast_compile()
+    prefer_fast_compile(compile_bound=args.command in COMPILE_BOUND_COMMANDS)
     if args.command in BATCH_COMMANDS:
         expose_cpu_cores()
     bad_input = _bad_input_errors()

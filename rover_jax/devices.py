@@ -27,6 +27,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 _FLAG = "--xla_force_host_platform_device_count"
 _PRESET_FLAG = "--xla_cpu_opt_preset"
+_EMITTER_FLAG = "--xla_cpu_use_fusion_emitters"
 
 
 def cpu_core_count() -> int:
@@ -72,16 +73,30 @@ def _knows_preset_flag() -> bool:
     return (major, minor) >= (0, 10)
 
 
-def prefer_fast_compile() -> bool:
-    """Ask XLA's CPU compiler for its FAST_COMPILE optimisation preset (see the module doc).
-    Returns whether it was asked for. Does nothing when XLA_FLAGS already names a preset,
-    when ROVER_JAX_FAST_COMPILE=0, or once JAX has initialised its backends."""
+def prefer_fast_compile(compile_bound: bool = False) -> bool:
+    """Ask XLA's CPU compiler for its FAST_COMPILE optimisation preset (see the module doc),
+    and for a compile-bound job (`compile_bound`) also for its older loop emitters
+    (`--xla_cpu_use_fusion_emitters=false`). Returns whether the preset was asked for. Does
+    nothing when ROVER_JAX_FAST_COMPILE=0 or once JAX has initialised its backends; a preset
+    or an emitter choice already in XLA_FLAGS wins.
+
+    The emitters are a trade (2-core Xeon, cold cache, alternating runs): `rover-jax
+    identify` on the example log took 155-161 s against 211-213 s with half the peak memory,
+    and the closed-loop gradient of `rover-jax bench` compiled in 82 s against 109-134 s,
+    but batch-4096 rollouts ran 15-25% slower (closed loop 2.0e5-2.2e5 against 2.2e5-2.6e5
+    rover-steps/s). So identify, simulate, reproduce and the test suite take them; bench,
+    tune, sweep and montecarlo, whose time is the rollouts', keep the newer ones."""
     flags = os.environ.get("XLA_FLAGS", "")
-    if (_PRESET_FLAG in flags or os.environ.get("ROVER_JAX_FAST_COMPILE", "1") == "0"
-            or not _knows_preset_flag() or _backends_started()):
+    if (os.environ.get("ROVER_JAX_FAST_COMPILE", "1") == "0" or not _knows_preset_flag()
+            or _backends_started()):
         return False
-    os.environ["XLA_FLAGS"] = f"{flags} {_PRESET_FLAG}=FAST_COMPILE".strip()
-    return True
+    asked = _PRESET_FLAG not in flags
+    if asked:
+        flags = f"{flags} {_PRESET_FLAG}=FAST_COMPILE".strip()
+    if compile_bound and _EMITTER_FLAG not in flags:
+        flags = f"{flags} {_EMITTER_FLAG}=false"
+    os.environ["XLA_FLAGS"] = flags
+    return asked
 
 
 def batch_mesh(devices=None) -> Mesh:

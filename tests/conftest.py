@@ -4,12 +4,12 @@ import sys
 
 import jax
 
-# XLA's CPU FAST_COMPILE preset, as the command line sets it (rover_jax.devices): the suite
-# is compile-bound. Set before any test starts JAX's backends; the notebooks' kernels and
+# XLA's CPU FAST_COMPILE preset and its faster-compiling loop emitters, as the command line
+# sets them for identify (rover_jax.devices): the suite is compile-bound. Set before any test starts JAX's backends; the notebooks' kernels and
 # the CLI subprocesses inherit it through the environment.
 from rover_jax.devices import prefer_fast_compile  # noqa: E402
 
-prefer_fast_compile()
+prefer_fast_compile(compile_bound=True)
 # Physics tests run in float64; float32 is checked separately where speed matters.
 jax.config.update("jax_enable_x64", True)
 # One on-disk cache of compiled programs for the whole run (and subprocesses, through the

@@ -146,16 +146,16 @@ def test_no_device_flag_once_jax_has_started(monkeypatch):
     assert "XLA_FLAGS" not in os.environ  # nothing leaks into subprocesses
 
 
-def _preset_in_subprocess(env_extra):
+def _preset_in_subprocess(env_extra, compile_bound=False):
     """(asked, XLA_FLAGS seen by the backend, a jitted value) in a fresh interpreter."""
     code = ("import os\n"
             "from rover_jax.devices import prefer_fast_compile\n"
-            "asked = prefer_fast_compile()\n"
+            f"asked = prefer_fast_compile(compile_bound={compile_bound})\n"
             "import jax, jax.numpy as jnp\n"
             "v = float(jax.jit(lambda x: jnp.sin(x) * 2.0)(jnp.float32(0.5)))\n"
-            "print(asked, repr(os.environ.get('XLA_FLAGS', '')), v)\n")
-    asked, flags, value = _python_in_subprocess(code, env_extra).split()
-    return asked == "True", flags.strip("'"), float(value)
+            "print(asked, v, os.environ.get('XLA_FLAGS', ''))\n")
+    asked, value, flags = (_python_in_subprocess(code, env_extra).rstrip("\n") + " ").split(" ", 2)
+    return asked == "True", flags.strip(), float(value)
 
 
 def test_commands_ask_for_the_fast_compile_preset_unless_told_otherwise():
@@ -168,3 +168,27 @@ def test_commands_ask_for_the_fast_compile_preset_unless_told_otherwise():
     assert not asked and flags == "--xla_cpu_opt_preset=FAST_RUNTIME"
     asked, flags, _ = _preset_in_subprocess({"ROVER_JAX_FAST_COMPILE": "0"})
     assert not asked and "opt_preset" not in flags
+
+
+def test_compile_bound_commands_ask_for_the_older_loop_emitters():
+    # Only a compile-bound job asks for them, and this XLA accepts the flag and computes right.
+    asked, flags, value = _preset_in_subprocess({}, compile_bound=True)
+    assert asked and "--xla_cpu_opt_preset=FAST_COMPILE" in flags
+    assert "--xla_cpu_use_fusion_emitters=false" in flags
+    assert abs(value - 2.0 * np.sin(0.5)) < 1e-6
+    _, flags, _ = _preset_in_subprocess({})
+    assert "fusion_emitters" not in flags
+    # The user's own emitter choice wins; ROVER_JAX_FAST_COMPILE=0 turns both off.
+    _, flags, _ = _preset_in_subprocess({"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true"},
+                                        compile_bound=True)
+    assert "--xla_cpu_use_fusion_emitters=false" not in flags
+    assert "--xla_cpu_opt_preset=FAST_COMPILE" in flags
+    asked, flags, _ = _preset_in_subprocess({"ROVER_JAX_FAST_COMPILE": "0"}, compile_bound=True)
+    assert not asked and flags == ""
+
+
+def test_only_compile_bound_commands_choose_the_older_emitters():
+    from rover_jax import cli
+
+    assert set(cli.COMPILE_BOUND_COMMANDS) == {"identify", "simulate", "reproduce"}
+    assert not {"bench", "tune", "sweep", "montecarlo"} & set(cli.COMPILE_BOUND_COMMANDS)
