@@ -5,8 +5,9 @@ import sys
 import jax
 
 # XLA's CPU FAST_COMPILE preset and its faster-compiling loop emitters, as the command line
-# sets them for identify (rover_jax.devices): the suite is compile-bound. Set before any test starts JAX's backends; the notebooks' kernels and
-# the CLI subprocesses inherit it through the environment.
+# sets them for identify (rover_jax.devices): the suite is compile-bound. Set before any
+# test starts JAX's backends; the notebooks' kernels and the CLI subprocesses inherit them
+# through the environment.
 from rover_jax.devices import prefer_fast_compile  # noqa: E402
 
 prefer_fast_compile(compile_bound=True)

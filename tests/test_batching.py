@@ -153,8 +153,9 @@ def _preset_in_subprocess(env_extra, compile_bound=False):
             f"asked = prefer_fast_compile(compile_bound={compile_bound})\n"
             "import jax, jax.numpy as jnp\n"
             "v = float(jax.jit(lambda x: jnp.sin(x) * 2.0)(jnp.float32(0.5)))\n"
-            "print(asked, v, os.environ.get('XLA_FLAGS', ''))\n")
-    asked, value, flags = (_python_in_subprocess(code, env_extra).rstrip("\n") + " ").split(" ", 2)
+            "print(asked, v, sep='\\n')\n"
+            "print(os.environ.get('XLA_FLAGS', ''))\n")
+    asked, value, flags = _python_in_subprocess(code, env_extra).split("\n")[:3]
     return asked == "True", flags.strip(), float(value)
 
 
