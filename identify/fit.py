@@ -23,6 +23,7 @@ import dataclasses
 import time
 from typing import Callable
 
+import jax
 import numpy as np
 
 from rover_jax.logs import Log
@@ -41,7 +42,11 @@ DEFAULT_FIT = rovers_mod.PLANAR.default_fit  # the four-wheel rover's: rovers.FO
 # does not say; the second pass replaces it by the residual RMS.
 _ROUGH_NOISE_FRACTION = 0.02
 # (continuity weight, iteration budget) of the continuation stages before the final one.
-_CONTINUATION = ((0.01, 6), (0.1, 6), (1.0, 10))
+# Budgets of 4, 4 and 8 reached the same optimum (cost equal to 1e-8) as 6, 6 and 10 with 21-25
+# Jacobian evaluations in all instead of 26-28, on the example log and two synthetic ones (the
+# neighbouring budgets 3-5, 4-5 and 7-9 as well); shorter final stages or a last continuation
+# stage below weight 1 took more in all.
+_CONTINUATION = ((0.01, 4), (0.1, 4), (1.0, 8))
 # The continuation stages use a Huber loss with this threshold [noise std]: a segment that
 # a poor early parameter guess sends into the wrong basin of its own initial state (a wheel
 # that breaks loose in the model but not in the log, or the reverse) then pulls on the
@@ -145,6 +150,13 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     measured columns compared (default: every column of the logs the rover's model predicts).
     """
     t_start = time.perf_counter()
+    if not jax.config.jax_enable_x64:
+        # In float32 the fit runs and returns numbers: on the example log the held-out refit
+        # then stopped at 1e4 times its float64 cost, so refuse instead.
+        raise RuntimeError("identification needs float64: call "
+                           "jax.config.update('jax_enable_x64', True) before fit_logs (the "
+                           "multiple-shooting normal equations are too ill-conditioned for "
+                           "float32)")
     rover = rovers_mod.for_logs(logs) if rover is None else rovers_mod.get(rover)
     check_logs(logs, rover)
     pm = rover.params

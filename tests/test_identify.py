@@ -177,3 +177,19 @@ def test_example_log_ships_with_truth():
     assert log.meta["terrain"].startswith("iso8608:C")
     for k in FIT:
         assert abs(truth[k] / PRESET[k] - 1.0) > 0.2, k
+
+
+def test_fit_logs_refuses_float32():
+    """A library call without float64 would fit and return numbers (the held-out refit
+    stopped at 1e4 times its float64 cost on the example log): it is refused, with the fix."""
+    import jax
+
+    from identify.cli import example_log_path
+
+    log = read_log(example_log_path())
+    jax.config.update("jax_enable_x64", False)
+    try:
+        with pytest.raises(RuntimeError, match=r"float64.*jax_enable_x64"):
+            fit_logs([log])
+    finally:
+        jax.config.update("jax_enable_x64", True)

@@ -146,12 +146,13 @@ def test_scipy_baseline_runs_every_solve_of_the_fit_through_scipy(log_path, ours
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="SciPy trf with jac_sparsity stalls short of the optimum "
-                   "from the preset (measured: cost 2630.7 against 2329.58, C_x 21212 against "
-                   "22027, 3.7 std; also with SciPy's default tolerances, lsmr atol=btol=1e-12, "
-                   "or x_scale=1 (cost 2362))")
 def test_scipy_sparse_fd_reaches_our_optimum(log_path, ours):
-    """Tolerance: both solvers stop at a relative cost change of 1e-6. Near the optimum the
+    """With the continuation budgets of 6, 6 and 10 evaluations SciPy's trf with jac_sparsity
+    stalled short of the optimum from the preset (a strict xfail: cost 2630.7 against
+    2329.58, C_x 21212 against 22027, 3.7 std); with 4, 4 and 8 (identify/fit.py) it reaches
+    it, and this test holds it there.
+
+    Tolerance: both solvers stop at a relative cost change of 1e-6. Near the optimum the
     cost is c* + 0.5 sum((d theta_i / sigma_i)^2) with c* about half the number of residual
     rows (about 2000 here), so stopping 1e-6 * c* early leaves a parameter within
     sqrt(2e-6 c*) ~ 0.06 of its noise standard deviation sigma_i (the Gauss-Newton std our
