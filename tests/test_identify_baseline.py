@@ -147,10 +147,10 @@ def test_scipy_baseline_runs_every_solve_of_the_fit_through_scipy(log_path, ours
 
 @pytest.mark.slow
 def test_scipy_sparse_fd_reaches_our_optimum(log_path, ours):
-    """With the continuation budgets of 6, 6 and 10 evaluations SciPy's trf with jac_sparsity
-    stalled short of the optimum from the preset (a strict xfail: cost 2630.7 against
-    2329.58, C_x 21212 against 22027, 3.7 std); with 4, 4 and 8 (identify/fit.py) it reaches
-    it, and this test holds it there.
+    """This was a strict xfail: SciPy's trf with jac_sparsity had stalled short of the optimum
+    from the preset (cost 2630.7 against 2329.58, C_x 21212 against 22027, 3.7 std). Since
+    the two-sweep IMEX step it reaches it (cost 2329.572794 against our 2329.572785 with the
+    continuation budgets of 6, 6, 10; it passes with 4, 4, 8 too), so the test holds it there.
 
     Tolerance: both solvers stop at a relative cost change of 1e-6. Near the optimum the
     cost is c* + 0.5 sum((d theta_i / sigma_i)^2) with c* about half the number of residual
