@@ -187,9 +187,10 @@ def test_fit_logs_refuses_float32():
     from identify.cli import example_log_path
 
     log = read_log(example_log_path())
+    was = bool(jax.config.jax_enable_x64)
     jax.config.update("jax_enable_x64", False)
     try:
         with pytest.raises(RuntimeError, match=r"float64.*jax_enable_x64"):
             fit_logs([log])
     finally:
-        jax.config.update("jax_enable_x64", True)
+        jax.config.update("jax_enable_x64", was)
