@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy.optimize import minimize
+from scipy.optimize import minimize, root
 
 from rover_jax import allocation as AL
 
@@ -53,6 +53,28 @@ def _reference_qp(w, pos, lim):
     return r.x.reshape(4, 2), r.fun
 
 
+def _kkt_point(w, pos, lim, f_start):
+    """The optimum of P from its KKT conditions, solved by scipy's hybrid Powell root finder.
+
+    Stationarity of 1/2 |f_i|^2 / c_i - y.(A u - w) + mu_i (|f_i|^2 - c_i^2) / 2 with mu_i >= 0
+    gives f_i = c_i z_i / max(1, |z_i|), z_i = A_i^T y; feasibility leaves A u(y) = w, three
+    equations in y. P is convex, so a point meeting them is its unique optimum. The root
+    finder starts from the y that best explains f_start (SLSQP's answer), f_i / c_i = A_i^T y.
+    """
+    A = np.asarray(AL.wrench_matrix(jnp.asarray(pos)))
+    Ai = A.reshape(3, 4, 2).transpose(1, 0, 2)  # (4, 3, 2)
+
+    def forces(y):
+        z = np.einsum("ikj,k->ij", Ai, y)
+        return lim[:, None] * z / np.maximum(1.0, np.linalg.norm(z, axis=1))[:, None]
+
+    y0 = np.linalg.lstsq(np.concatenate([a.T for a in Ai]), (f_start / lim[:, None]).ravel(),
+                         rcond=None)[0]
+    sol = root(lambda y: A @ forces(y).ravel() - w, y0, method="hybr", options=dict(xtol=1e-15))
+    f = forces(sol.x)
+    return f, np.max(np.abs(A @ f.ravel() - w))
+
+
 def _objective(f, lim):
     return 0.5 * np.sum(np.asarray(f) ** 2 / lim[:, None])
 
@@ -96,8 +118,11 @@ def test_feasible_wrenches_are_met_exactly_inside_the_friction_circles():
 
 
 def test_feasible_qp_matches_slsqp_optimum():
-    """Where the minimum norm saturates, the allocation is the QP's optimum (objective equal
-    to SLSQP's within 1e-9 relative; SLSQP meets A u = w only to ~1e-8 itself)."""
+    """Where the minimum norm saturates, the allocation is the QP's optimum: its objective is
+    no worse than SLSQP's (a feasible point of P) and within 1e-9 relative of it, and its
+    forces equal the point that meets P's KKT conditions to 1e-6 N. SLSQP's own forces are not
+    the reference: scipy 1.17's SLSQP stops short of the optimum, forces up to 1.3e-3 N off
+    with an objective 2-4e-9 above it (measured on these six wrenches)."""
     W = _feasible_wrenches(60, seed=3)
     f0 = np.asarray(jax.vmap(AL.weighted_min_norm, in_axes=(0, None, None))(jnp.asarray(W), POS, LIM))
     needs_qp = (np.linalg.norm(f0, axis=-1) / LIM > 1.0).any(1)
@@ -105,10 +130,14 @@ def test_feasible_qp_matches_slsqp_optimum():
     assert len(picked) == 6
     for w in picked:
         a = allocate(jnp.asarray(w), POS, LIM)
-        f_ref, obj_ref = _reference_qp(w, POS, LIM)
+        f_slsqp, obj_slsqp = _reference_qp(w, POS, LIM)
+        f_kkt, kkt_residual = _kkt_point(w, POS, LIM, f_slsqp)
+        assert kkt_residual < 1e-9, kkt_residual  # [N], [N m]: the KKT point is feasible
         assert np.max(np.asarray(a.utilisation)) > 1.0 - 1e-9  # a wheel is at its limit
-        assert abs(_objective(a.force, LIM) - obj_ref) <= 1e-9 * obj_ref
-        np.testing.assert_allclose(a.force, f_ref, rtol=0, atol=1e-3)  # [N]
+        obj = _objective(a.force, LIM)
+        assert obj <= obj_slsqp * (1 + 1e-13), (obj, obj_slsqp)
+        assert obj_slsqp - obj <= 1e-9 * obj_slsqp, (obj, obj_slsqp)
+        np.testing.assert_allclose(a.force, f_kkt, rtol=0, atol=1e-6)  # [N]
 
 
 @pytest.mark.parametrize("w", [[0.0, 0.0, 3000.0], [2100.0, 0.0, 0.0], [1e4, 1e4, 0.0],
