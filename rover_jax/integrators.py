@@ -36,13 +36,14 @@ _DELTA = 1.0 - 1.0 / (2.0 * _GAMMA)
 NEWTON_ITERATIONS = 12
 _COUPLING_SWEEPS = 2
 _SWEEP_ITERATIONS = 4
-# Stages 2-3 and the coupling sweeps are traced once (a scan / fori_loop) but unrolled when
-# lowered: XLA on CPU then fuses across them instead of copying the loop carry (the
-# Kinematics pytree) every iteration. Measured on the 2-core machine: a batch-4096 float32
-# open-loop rollout ran 1.7x faster, and the identification Jacobian (16 tangents) compiled
-# in 55 s instead of 236 s and ran 4.7x faster than with rolled loops.
+# Stages 2-3 are traced once (a scan) but unrolled when lowered: XLA on CPU then fuses across
+# them instead of copying the loop carry (the Kinematics pytree) every iteration. Measured on
+# the 2-core machine: a batch-4096 float32 open-loop rollout ran 1.7x faster, and the
+# identification Jacobian (16 tangents) compiled in 55 s instead of 236 s and ran 4.7x
+# faster than with rolled loops. The coupling sweeps after the first are a Python loop
+# (one with the default two sweeps): a loop primitive of one iteration only adds a level
+# of nesting for every transformation to walk.
 _UNROLL_STAGES = 2
-_UNROLL_SWEEPS = 2
 
 
 def _spin_rate_fn(params, kin, law, command, classic):
@@ -157,9 +158,8 @@ def _implicit_stage(params, ref, terrain, law, command, q, qbd_explicit, base, h
     # The first sweep gets the full Newton budget; later ones start next to the solution
     # (the coupling moves it by ~1%) and need a few iterations each.
     carry = sweep((guess, jnp.zeros_like(guess), react_guess, kin), NEWTON_ITERATIONS)
-    carry = jax.lax.fori_loop(0, _COUPLING_SWEEPS - 1,
-                              lambda k, c: sweep(c, _SWEEP_ITERATIONS), carry,
-                              unroll=_UNROLL_SWEEPS)
+    for _ in range(_COUPLING_SWEEPS - 1):
+        carry = sweep(carry, _SWEEP_ITERATIONS)
     omega, spin_acc, react, kin = carry
     return omega, spin_acc, qbd_explicit + h * react, kin, Lc, react
 

@@ -141,7 +141,15 @@ def rollout(params: Params, terrain: Terrain, state0: State, inputs: Inputs, *,
         def sub(s, _):
             return step(params, ref, terrain, law, command, s, h, classic), None
 
-        state, _ = jax.lax.scan(sub, state, None, length=substeps)
+        if substeps == 1:
+            # No scan of length one: inside the checkpointed interval it is one more loop
+            # for linearisation, partial evaluation and transposition to walk, and one more
+            # residual stack. Measured (2-core AMD, float32, alternating runs): the batch-64
+            # closed-loop gradient of `rover-jax bench` compiled in 89-90 s against 105-131 s
+            # and cost 5.7-7.0x the forward pass against 8.0-10.8x.
+            state = sub(state, None)[0]
+        else:
+            state, _ = jax.lax.scan(sub, state, None, length=substeps)
         return (state, pstate), command
 
     if checkpoint:
