@@ -156,14 +156,19 @@ def rollout(params: Params, terrain: Terrain, state0: State, inputs: Inputs, *,
         interval = jax.checkpoint(interval)
 
     def group(carry, xs):
-        carry, commands = jax.lax.scan(interval, carry, xs)
+        if record_every == 1:  # no scan of length one (see `interval`)
+            carry, last = interval(carry, xs)
+        else:
+            carry, commands = jax.lax.scan(interval, carry, xs)
+            last = jax.tree_util.tree_map(lambda c: c[-1], commands)
         if record is None:
             return carry, None
-        last = jax.tree_util.tree_map(lambda c: c[-1], commands)
         return carry, record(params, ref, terrain, law, last, carry[0])
 
     xs = (inputs.t, inputs.dt, inputs.u)
-    xs = jax.tree_util.tree_map(lambda a: a.reshape((K // record_every, record_every) + a.shape[1:]), xs)
+    if record_every > 1:
+        xs = jax.tree_util.tree_map(
+            lambda a: a.reshape((K // record_every, record_every) + a.shape[1:]), xs)
     (state, pstate), records = jax.lax.scan(group, (state0, policy_state), xs)
     return state, pstate, records
 
