@@ -6,8 +6,10 @@ whole file: the validation batch, the unstable set, the CLI runs and the 2x2x4 s
 batch 16. float32 throughout (the tuner's dtype), whatever conftest sets.
 """
 
+import dataclasses
 import json
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -62,6 +64,28 @@ def test_unstable_gains_fail_with_a_count_not_nan(tuned):
     assert np.all(np.isfinite(m["objective"]))
     assert np.all(m["objective"] == objective.ObjectiveConfig().failure_penalty)
     assert np.isfinite(s["objective"]["mean"])
+
+
+def test_a_non_finite_rollout_spoils_only_its_own_gradient(tuned):
+    """The tuner's per-rollout gradients (the gradient of the summed objectives with respect
+    to per-rollout copies of the gains): a terrain of NaN heights in row 3 of the training
+    batch leaves row 3 non-finite and every other row's objective and gradient bit for bit
+    what they are without it (same compiled program as the tuning: batch 8)."""
+    from tune.tuning import _grad_fn
+
+    grad_fn = _grad_fn(SC, None, "diagonal")
+    theta = transforms.init(C.paper_gains(batch.DTYPE), "diagonal")
+    train = scenarios.terrain_batch(SC.terrain, 0, 8)
+    poisoned = dataclasses.replace(train, heights=train.heights.at[3].set(jnp.nan))
+    (J, _), g = grad_fn(theta, P, train)
+    (J_bad, _), g_bad = grad_fn(theta, P, poisoned)
+    rows = np.array([i for i in range(8) if i != 3])
+    leaves, leaves_bad = jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(g_bad)
+    assert np.all(np.isfinite(np.asarray(J))) and all(np.all(np.isfinite(l)) for l in leaves)
+    assert not all(np.all(np.isfinite(np.asarray(l)[3])) for l in leaves_bad)
+    np.testing.assert_array_equal(np.asarray(J_bad)[rows], np.asarray(J)[rows])
+    for l, lb in zip(leaves, leaves_bad):
+        np.testing.assert_array_equal(np.asarray(lb)[rows], np.asarray(l)[rows])
 
 
 def test_log_cholesky_transform_round_trip():

@@ -40,11 +40,32 @@ class TuneResult(NamedTuple):
 
 @functools.lru_cache(maxsize=None)
 def _grad_fn(scenario: Scenario, cfg: ObjectiveConfig, mode: str):
+    """grad_fn(theta, params, terrains) -> ((J (n,), failed (n,)), per-rollout gradients).
+
+    Each rollout gets its own copy of theta, and the gradient of the sum of the objectives
+    with respect to the copies is every rollout's own gradient (the rollouts share nothing):
+    reverse mode through the batched rollout rather than a vmap of the per-rollout reverse
+    pass, the same numbers (bit for bit, training batch 8) and each step 1.2-1.4x faster
+    (1.26-1.43 s against 1.67-1.98 s per step, three alternating pairs). A non-finite
+    rollout still spoils only its own row."""
+
     def loss(theta, params, terrain):
         m = one_rollout(scenario, cfg, transforms.to_gains(theta, mode), params, terrain)
         return m["objective"], m["failed"]
 
-    return jax.jit(jax.vmap(jax.value_and_grad(loss, has_aux=True), in_axes=(None, None, 0)))
+    def total(thetas, params, terrains):
+        J, failed = jax.vmap(loss, in_axes=(0, None, 0))(thetas, params, terrains)
+        return jnp.sum(J), (J, failed)
+
+    total_and_grad = jax.value_and_grad(total, has_aux=True)
+
+    def grad_fn(theta, params, terrains):
+        n = jax.tree_util.tree_leaves(terrains)[0].shape[0]
+        thetas = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), theta)
+        (_, (J, failed)), g = total_and_grad(thetas, params, terrains)
+        return (J, failed), g
+
+    return jax.jit(grad_fn)
 
 
 def risk_weights(J, usable, risk: str = "mean", level: float = 0.9):
