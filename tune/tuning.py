@@ -1,6 +1,6 @@
 """Gradient-based gain tuning over a training terrain batch (optax, adam in log space).
 
-Each step differentiates every training rollout separately (vmap of value_and_grad), drops
+Each step differentiates every training rollout separately (`_grad_fn`), drops
 the gradients of failed rollouts and of any that came out non-finite, and combines the rest
 with the weights of the training risk: "mean" (equal weights) or "cvar" (the worst
 (1 - level) fraction). Per-rollout gradients are what keeps one diverging terrain from
