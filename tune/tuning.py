@@ -25,7 +25,7 @@ from rover_jax.controller import Gains
 from rover_jax.params import Params
 
 from . import transforms
-from .batch import cast, evaluate, one_rollout
+from .batch import batch_size, broadcast, cast, evaluate, one_rollout
 from .objective import ObjectiveConfig, cvar
 from .scenarios import Scenario
 
@@ -60,8 +60,7 @@ def _grad_fn(scenario: Scenario, cfg: ObjectiveConfig, mode: str):
     total_and_grad = jax.value_and_grad(total, has_aux=True)
 
     def grad_fn(theta, params, terrains):
-        n = jax.tree_util.tree_leaves(terrains)[0].shape[0]
-        thetas = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), theta)
+        thetas = broadcast(theta, batch_size(terrains))
         (_, (J, failed)), g = total_and_grad(thetas, params, terrains)
         return (J, failed), g
 
