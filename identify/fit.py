@@ -31,7 +31,7 @@ from rover_jax.params import ParameterError
 
 from . import rovers as rovers_mod
 from .data import build_segments, check_logs, terrain_for_log
-from .jacobian import scale_rows
+from .jacobian import gram, restrict, rmatvec, scale_rows
 from .problem import Problem, StatesOnly
 from .rovers import RoverID
 from .solvers import SolveResult, levenberg_marquardt, optax_then_lbfgs
@@ -58,6 +58,10 @@ _HUBER_K = 3.0
 # (whose Gauss-Newton covariance is the reported uncertainty) runs from there.
 _RESTART_RMS = 2.0
 _RESTART_ITERATIONS = 10
+# --method lbfgs: L-BFGS iterations per Levenberg-Marquardt iteration of a stage's budget
+# (an L-BFGS iteration learns one curvature pair; an LM iteration solves the Gauss-Newton
+# model exactly).
+_LBFGS_STEPS_PER_ITERATION = 5
 
 
 @dataclasses.dataclass
@@ -242,10 +246,22 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
                                        x_init, free, rows,
                                        max_iter=iters, progress=progress)
         if method == "lbfgs":
-            loss = problem.loss_function(rows)
-            out = optax_then_lbfgs(loss, x_init, free, progress=progress)
+            f = rj_huber if robust else rj
+
+            def value_and_grad(x):
+                r, J = f(x)
+                r, J = r[rows], restrict(J, rows, free)
+                return 0.5 * float(r @ r), rmatvec(J, r)
+
+            # Jacobi scaling from the Jacobian at the start: the kept evaluation, which
+            # the first cost evaluation then reuses.
+            _, J = f(x_init)
+            scale = np.sqrt(np.maximum(np.diag(gram(restrict(J, rows, free))), 1e-300))
+            out = optax_then_lbfgs(value_and_grad, x_init, free, scale=scale,
+                                   lbfgs_steps=_LBFGS_STEPS_PER_ITERATION * iters,
+                                   progress=progress)
             r, J = rj(out.x)
-            out.residual, out.jacobian = r[rows], J.restrict(rows, free)
+            out.residual, out.jacobian = r[rows], restrict(J, rows, free)
             return out
         raise ParameterError(f"unknown method '{method}' (known: lm, lbfgs)")
 

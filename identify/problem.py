@@ -230,19 +230,6 @@ class Problem:
         r, J = self.residual_and_blocks(theta, states)
         return r, J.dense()
 
-    def residual_jax(self, x):
-        """The full residual vector as a JAX function of x = (theta, states.ravel())."""
-        theta, states = x[:self.P], x[self.P:].reshape(self.S, self.N)
-        pred, end = self._segment_outputs(theta, states)
-        w = jnp.asarray(self._weights())
-        data = ((pred - jnp.asarray(self.seg.y)) * w).ravel()
-        return jnp.concatenate([data, self._continuity(states, end)])
-
-    def loss_function(self, rows):
-        """0.5 |r[rows]|^2 as a JAX-traceable function of the full unknown vector."""
-        rows = jnp.asarray(np.asarray(rows))
-        return lambda x: 0.5 * jnp.sum(self.residual_jax(x)[rows] ** 2)
-
     def predictions(self, theta, states):
         """Model outputs (S, L + 1, C) and segment end states: from the kept Jacobian
         evaluation when it is at this point, else one primal rollout."""

@@ -125,64 +125,110 @@ def levenberg_marquardt(residual_and_jacobian: Callable, residual: Callable, x0:
                        history=history, jacobian=J, residual=r)
 
 
-def optax_then_lbfgs(loss: Callable, x0: np.ndarray, free: np.ndarray,
-                     adam_steps: int = 100, lbfgs_steps: int = 100, learning_rate: float = 1e-2,
-                     tol: float = 1e-10, progress: Callable | None = None) -> SolveResult:
-    """First-order phase (Adam) then L-BFGS with optax's zoom line search, on 0.5 |r|^2.
+def optax_then_lbfgs(value_and_grad: Callable, x0: np.ndarray, free: np.ndarray,
+                     scale: np.ndarray | None = None, adam_steps: int = 10,
+                     lbfgs_steps: int = 100, learning_rate: float = 0.1, ftol: float = 1e-9,
+                     gtol: float = 1e-8, progress: Callable | None = None) -> SolveResult:
+    """A first-order phase (optax Adam), then optax's L-BFGS with its zoom line search.
 
-    loss(x) is a JAX-traceable function of the full unknown vector; only `free` entries move.
-    Gradients are reverse mode through the checkpointed rollouts.
+    value_and_grad(x) -> (f, g): the cost and its gradient with respect to the `free` entries
+    of the full unknown vector x, host arrays (in the fit: one evaluation of the compiled
+    Jacobian program, g = J^T r). Only `free` entries move. optax drives it through a
+    callback: its update (memory, two-loop recursion, line search) is a small jitted program
+    compiled once per solve, and every cost evaluation is the caller's compiled program, so
+    nothing heavy is compiled here.
+
+    scale: the free unknowns are optimised as z = scale * (x - x0) (default 1): with the
+    Jacobian's column norms (Jacobi preconditioning) every direction has unit curvature in
+    the Gauss-Newton model, which Adam's step size and L-BFGS's first step rely on.
+    Stops when an iteration lowers the cost by less than ftol (relative) twice running, when
+    the largest scaled gradient component is below gtol * max(1, f), or when the line search
+    finds no lower point.
     """
     import jax
     import jax.numpy as jnp
     import optax
 
-    free_idx = jnp.asarray(np.asarray(free))
-    x_full = jnp.asarray(np.array(x0, dtype=float))
+    free = np.asarray(free)
+    x_ref = np.array(x0, dtype=float)
+    d = np.ones(free.size) if scale is None else np.asarray(scale, dtype=float)
     start = time.perf_counter()
+    count = [0]
 
+    def host(z):
+        x = x_ref.copy()
+        x[free] += np.asarray(z, dtype=float) / d
+        f, g = value_and_grad(x)
+        count[0] += 1
+        f = float(f)
+        g = np.asarray(g, dtype=float) / d
+        if not (np.isfinite(f) and np.all(np.isfinite(g))):
+            f, g = np.inf, np.zeros_like(g)  # the line search backs off a non-finite point
+        return np.float64(f), g
+
+    shapes = (jax.ShapeDtypeStruct((), jnp.float64), jax.ShapeDtypeStruct((free.size,), jnp.float64))
+
+    @jax.custom_vjp
     def f(z):
-        return loss(x_full.at[free_idx].set(z))
+        return jax.pure_callback(host, shapes, z)[0]
 
-    z = x_full[free_idx]
-    history = []
+    def f_fwd(z):
+        val, g = jax.pure_callback(host, shapes, z)
+        return val, g
+
+    f.defvjp(f_fwd, lambda g, ct: (ct * g,))
+
+    z = jnp.zeros(free.size, jnp.float64)
+    val, g = host(z)
+    history = [(0, float(val), time.perf_counter() - start)]
+    if progress is not None:
+        progress(0, float(val))
     adam = optax.adam(learning_rate)
-    value_and_grad = jax.jit(jax.value_and_grad(f))
-
-    @jax.jit
-    def adam_step(z, state):
-        val, g = jax.value_and_grad(f)(z)
-        updates, state = adam.update(g, state, z)
-        return optax.apply_updates(z, updates), state, val
-
     state = adam.init(z)
-    for k in range(adam_steps):
-        z, state, val = adam_step(z, state)
-        history.append((k, float(val), time.perf_counter() - start))
-        if progress is not None and k % 10 == 0:
-            progress(k, float(val))
-    solver = optax.lbfgs()
-    vg_state = optax.value_and_grad_from_state(f)
-
-    @jax.jit
-    def lbfgs_step(z, state):
-        val, g = vg_state(z, state=state)
-        updates, state = solver.update(g, state, z, value=val, grad=g, value_fn=f)
-        return optax.apply_updates(z, updates), state, val
-
-    state = solver.init(z)
-    converged, it = False, adam_steps
-    for k in range(lbfgs_steps):
-        z_new, state, val = lbfgs_step(z, state)
-        it += 1
+    it = 0
+    for it in range(1, adam_steps + 1):
+        updates, state = adam.update(jnp.asarray(g), state, z)
+        z_new = optax.apply_updates(z, updates)
+        val_new, g_new = host(z_new)
+        if not val_new < val:  # a first-order step that does not help: on to L-BFGS
+            break
+        z, val, g = z_new, val_new, g_new
         history.append((it, float(val), time.perf_counter() - start))
         if progress is not None:
             progress(it, float(val))
-        done = float(jnp.linalg.norm(z_new - z)) <= tol * (1 + float(jnp.linalg.norm(z)))
-        z = z_new
-        if done:
-            converged = True
+
+    solver = optax.lbfgs()
+    value_and_grad_state = optax.value_and_grad_from_state(f)
+
+    @jax.jit
+    def lbfgs_step(z, state):
+        val, g = value_and_grad_state(z, state=state)
+        updates, state = solver.update(g, state, z, value=val, grad=g, value_fn=f)
+        return optax.apply_updates(z, updates), state
+
+    state = solver.init(z)
+    converged, message, small = False, "maximum iterations reached", 0
+    first = it
+    for it in range(first + 1, first + lbfgs_steps + 1):
+        z_new, state = lbfgs_step(z, state)
+        val_new = float(optax.tree_utils.tree_get(state, "value"))
+        g_new = np.asarray(optax.tree_utils.tree_get(state, "grad"))
+        if not val_new < val:
+            converged, message = True, "the line search finds no lower point"
             break
-    val, _ = value_and_grad(z)
-    return SolveResult(x=np.asarray(x_full.at[free_idx].set(z)), cost=float(val), iterations=it,
-                       converged=converged, message="optax adam + lbfgs", history=history)
+        small = small + 1 if val - val_new <= ftol * max(val, 1e-300) else 0
+        z, val, g = z_new, val_new, g_new
+        history.append((it, val, time.perf_counter() - start))
+        if progress is not None:
+            progress(it, val)
+        if small >= 2:
+            converged, message = True, "relative cost change below ftol twice running"
+            break
+        if np.max(np.abs(g)) <= gtol * max(1.0, val):
+            converged, message = True, "gradient below gtol"
+            break
+    x = x_ref.copy()
+    x[free] += np.asarray(z) / d
+    return SolveResult(x=x, cost=float(val), iterations=it, converged=converged,
+                       message=f"optax adam + lbfgs: {message} ({count[0]} evaluations)",
+                       history=history)

@@ -180,10 +180,11 @@ def test_scipy_sparse_fd_reaches_our_optimum(log_path, ours):
 
 
 @pytest.mark.slow
-def test_identify_method_lbfgs_lowers_cost_and_moves_to_truth(log_path, tmp_path, capsys):
-    """`--method lbfgs` (optax Adam, then L-BFGS with zoom line search, reverse-mode
-    gradients). Slow: every continuation stage compiles the reverse-mode gradient of the
-    rollouts anew (three jitted functions per stage), tens of minutes on a 2-core CPU."""
+def test_identify_method_lbfgs_reaches_the_levenberg_marquardt_optimum(log_path, ours,
+                                                                          tmp_path, capsys):
+    """`--method lbfgs` (optax Adam, then L-BFGS with zoom line search, on the gradient
+    J^T r of the compiled Jacobian program, Jacobi-scaled). Slow: its 260-odd iterations
+    take about a minute more than Levenberg-Marquardt's 20 on this log."""
     out = tmp_path / "lbfgs.json"
     sets = ",".join(f"{k}={v}" for k, v in FIXED.items())
     rc = main(["identify", log_path, "--method", "lbfgs", "--fit", ",".join(FIT),
@@ -199,15 +200,21 @@ def test_identify_method_lbfgs_lowers_cost_and_moves_to_truth(log_path, tmp_path
     # looser weight, so their costs are not comparable)
     last_stage = costs[stages[-1]:]
     assert np.isfinite(last_stage[-1]) and last_stage[-1] < last_stage[0]
-    for n in FIT:
+    # the same optimum as Levenberg-Marquardt's fit of the same log (`ours`): the cost to
+    # 1e-4, each parameter to a tenth of its standard error
+    ours.problem.continuity_weight = 1.0
+    assert last_stage[-1] <= _cost(ours.problem, ours.x, ours.train_rows) * (1 + 1e-4)
+    for i, n in enumerate(FIT):
         start, value = res[n]["start"], res[n]["value"]
-        assert abs(value - TRUTH[n]) < 0.5 * abs(start - TRUTH[n]), (n, start, value)
+        assert abs(value - ours.values[i]) < 0.1 * ours.uncertainty.std[i], (n, start, value)
 
 
 def test_optax_then_lbfgs_solves_a_small_least_squares_problem():
     """The solver behind --method lbfgs, on a cheap problem (an exponential fit, one unknown
-    held fixed): with optax 0.2.9's L-BFGS API it must reach the exact least-squares optimum
-    (noise-free data), and leave the fixed unknown alone."""
+    held fixed), driven through its host callback as the fit drives it: it must reach the
+    exact least-squares optimum (noise-free data), with and without a column scaling, and
+    leave the fixed unknown alone."""
+    import jax
     import jax.numpy as jnp
 
     from identify.solvers import optax_then_lbfgs
@@ -218,9 +225,20 @@ def test_optax_then_lbfgs_solves_a_small_least_squares_problem():
     def loss(x):
         return 0.5 * jnp.sum((x[0] * jnp.exp(-x[1] * t) - y) ** 2) + 0.0 * x[2]
 
+    vg = jax.jit(jax.value_and_grad(loss))
+    free = np.array([0, 1])
+    calls = []
+
+    def value_and_grad(x):
+        calls.append(x.copy())
+        f, g = vg(jnp.asarray(x))
+        return float(f), np.asarray(g)[free]
+
     x0 = np.array([1.0, 0.2, 3.0])
-    out = optax_then_lbfgs(loss, x0, np.array([0, 1]))
-    print("\n", out.x, out.cost, out.iterations, out.converged)
-    assert out.cost < 1e-10 * float(loss(jnp.asarray(x0)))
-    np.testing.assert_allclose(out.x[:2], [1.5, 0.7], rtol=1e-5)
-    assert out.x[2] == 3.0
+    for scale in (None, np.array([1e3, 1e-2])):
+        out = optax_then_lbfgs(value_and_grad, x0, free, scale=scale)
+        print("\n", out.x, out.cost, out.iterations, out.converged, out.message)
+        assert out.cost < 1e-10 * float(loss(jnp.asarray(x0)))
+        np.testing.assert_allclose(out.x[:2], [1.5, 0.7], rtol=1e-5)
+        assert out.x[2] == 3.0 and all(c[2] == 3.0 for c in calls)
+        assert out.history[-1][1] == out.cost
