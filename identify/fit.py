@@ -253,10 +253,12 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
                 r, J = r[rows], restrict(J, rows, free)
                 return 0.5 * float(r @ r), rmatvec(J, r)
 
-            # Jacobi scaling from the Jacobian at the start: the kept evaluation, which
-            # the first cost evaluation then reuses.
+            # Jacobi scaling from the Jacobian at the start (the kept evaluation, which the
+            # first cost evaluation then reuses), with the Levenberg-Marquardt floor for
+            # columns the data hardly see.
             _, J = f(x_init)
-            scale = np.sqrt(np.maximum(np.diag(gram(restrict(J, rows, free))), 1e-300))
+            d = np.diag(gram(restrict(J, rows, free)))
+            scale = np.sqrt(np.maximum(d, 1e-12 * max(float(d.max()), 1e-300)))
             out = optax_then_lbfgs(value_and_grad, x_init, free, scale=scale,
                                    lbfgs_steps=_LBFGS_STEPS_PER_ITERATION * iters,
                                    progress=progress)
