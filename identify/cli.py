@@ -58,7 +58,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--segment", type=float, default=0.5,
                    help="multiple-shooting segment length [s] (default 0.5)")
     p.add_argument("--method", default="lm", choices=("lm", "lbfgs"),
-                   help="lm: Levenberg-Marquardt (default, 6-10x faster on the example log); "
+                   help="lm: Levenberg-Marquardt (default, 6-11x faster on the example log); "
                         "lbfgs: optax Adam then L-BFGS on the gradient of the same loss")
     p.add_argument("--max-iter", type=int, default=30)
     p.add_argument("--holdout", type=float, default=0.2,

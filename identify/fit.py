@@ -262,7 +262,7 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
             out = optax_then_lbfgs(value_and_grad, x_init, free, scale=scale,
                                    lbfgs_steps=_LBFGS_STEPS_PER_ITERATION * iters,
                                    progress=progress)
-            r, J = rj(out.x)
+            r, J = f(out.x)  # as Levenberg-Marquardt returns them (Huber in robust stages)
             out.residual, out.jacobian = r[rows], restrict(J, rows, free)
             return out
         raise ParameterError(f"unknown method '{method}' (known: lm, lbfgs)")

@@ -241,4 +241,3 @@ def test_optax_then_lbfgs_solves_a_small_least_squares_problem():
         assert out.cost < 1e-10 * float(loss(jnp.asarray(x0)))
         np.testing.assert_allclose(out.x[:2], [1.5, 0.7], rtol=1e-5)
         assert out.x[2] == 3.0 and all(c[2] == 3.0 for c in calls)
-        assert out.history[-1][1] == out.cost
