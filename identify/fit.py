@@ -34,7 +34,7 @@ from .data import build_segments, check_logs, terrain_for_log
 from .jacobian import gram, restrict, rmatvec, scale_rows
 from .problem import Problem, StatesOnly
 from .rovers import RoverID
-from .solvers import SolveResult, levenberg_marquardt, optax_then_lbfgs
+from .solvers import levenberg_marquardt, optax_then_lbfgs
 from .uncertainty import Uncertainty, gauss_newton_uncertainty
 
 DEFAULT_FIT = rovers_mod.PLANAR.default_fit  # the four-wheel rover's: rovers.FOUR_WHEEL

@@ -172,9 +172,6 @@ class Problem:
             self._last_jvps = (key, jax.tree_util.tree_map(np.asarray, out))
         return self._last_jvps[1]
 
-    def _segment_outputs(self, theta, states):
-        return _segment_outputs(*self._args(theta, states), **self._static)
-
     # -- parameters ------------------------------------------------------------------------
     def params(self, theta):
         return _params(self.base, self.names, jnp.asarray(self.ref_values), theta)
