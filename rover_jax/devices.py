@@ -124,7 +124,8 @@ def per_device(fn, batched: tuple[bool, ...], devices=None):
     """fn with each local device running it on its own slice of the batch (`jax.shard_map`
     over a one-axis mesh): `batched` flags the arguments whose leading axis is the batch (the
     others are replicated), and every output must carry the batch axis first. With a single
-    device, or a batch the devices do not divide (seen at call time), fn itself.
+    device, or a batch the devices do not divide (seen at call time), fn itself. Each device
+    runs a large slice in chunks (`in_chunks`).
 
     Why not just jit with sharded inputs: the rollouts' Newton loops stop when every lane of
     the batch has converged, and under automatic partitioning that test is global, so the
@@ -134,6 +135,8 @@ def per_device(fn, batched: tuple[bool, ...], devices=None):
     get fewer extra iterations than on one device: results differ at the Newton tolerance's
     level (the 10,000-sample Monte Carlo statistics agree to every printed digit)."""
     devices = jax.local_devices() if devices is None else devices
+    # Within a device, large slices run in chunks that stay in cache (`in_chunks`).
+    fn = in_chunks(fn, batched)
     if len(devices) < 2:
         return fn
     specs = tuple(PartitionSpec("batch") if b else PartitionSpec() for b in batched)
@@ -144,5 +147,51 @@ def per_device(fn, batched: tuple[bool, ...], devices=None):
     def call(*args):
         batch = jax.tree_util.tree_leaves(args[first])[0].shape[0]
         return (split if batch % len(devices) == 0 else fn)(*args)
+
+    return call
+
+
+
+# Rovers per chunk inside one device (`in_chunks`); ROVER_JAX_CHUNK=0 turns chunking off.
+CHUNK = 512
+
+
+def chunk_size() -> int:
+    wanted = os.environ.get("ROVER_JAX_CHUNK", "").strip()
+    return int(wanted) if wanted.isdigit() else CHUNK
+
+
+def in_chunks(fn, batched: tuple[bool, ...], chunk: int | None = None):
+    """fn (batched along the leading axis of the arguments flagged in `batched`, every output
+    batch-first) run on consecutive chunks of `chunk` rovers, one after another (`lax.map`),
+    when the batch is a multiple of it larger than one chunk; otherwise fn itself.
+
+    Why: a step is a chain of a few hundred small fused loops over the batch, each reading
+    and writing a handful of arrays of the batch's length; at 512 rovers they stay in a
+    core's 1 MB L2 cache, at 2048 they do not. Measured on the 2-core AMD (float32, dt = 1 ms,
+    batch 4096 over two devices, alternating in one process): the open-loop rollout ran
+    about 1.2x faster with chunks of 512 (chunks of 256 and 1024 within the noise of it);
+    the closed-loop rollout did not change beyond the noise. Results differ from one chunk at
+    the Newton tolerance's level only (each chunk's loops stop when its own lanes have
+    converged, as each device's do under `per_device`)."""
+    chunk = chunk_size() if chunk is None else chunk
+    if chunk <= 0:
+        return fn
+    first = batched.index(True)
+
+    def call(*args):
+        batch = jax.tree_util.tree_leaves(args[first])[0].shape[0]
+        if batch <= chunk or batch % chunk:
+            return fn(*args)
+        n = batch // chunk
+        split = lambda a: a.reshape((n, chunk) + a.shape[1:])
+        xs = tuple(jax.tree_util.tree_map(split, a) if b else None
+                   for a, b in zip(args, batched))
+
+        def one(x):
+            return fn(*(xi if b else a for xi, a, b in zip(x, args, batched)))
+
+        out = jax.lax.map(one, xs)
+        return jax.tree_util.tree_map(lambda a: a.reshape((batch,) + a.shape[2:]), out)
 
     return call

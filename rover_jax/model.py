@@ -206,16 +206,27 @@ def _finish(params, ref, terrain, q, qbd, pos, jac, curv) -> Kinematics:
     return with_rates(params, ref, kin, q, qbd)
 
 
-def _kappa(kin: Kinematics, qbd):
+def _velocities(jac, qbd):
+    """(10,) point velocities jac @ qbd, with the Jacobian's structure used as in
+    `mass_matrix` (unit rows for the chassis CoM, no psi entry in the wheel and strut rows)."""
+    thd3 = (qbd[0], qbd[1], qbd[2])
+    arm = qbd[2] + qbd[3]
+    rows = [sum(jac[r, j] * thd3[j] for j in range(3)) for r in range(4, 10)]
+    return jnp.stack([qbd[0], qbd[1], qbd[0] + jac[2, 2] * arm, qbd[1] + jac[3, 2] * arm]
+                     + rows)
+
+
+def _kappa(kin: Kinematics, qbd, vel):
     """Velocity-product accelerations (the acceleration of every point with q'' = 0) for
-    rates qbd at the configuration of `kin`; derivation in `kinematics`."""
+    rates qbd (point velocities vel) at the configuration of `kin`; derivation in
+    `kinematics`."""
     c, h1, h2, D = kin.curv[0:2], kin.curv[2:4], kin.curv[4:6], kin.curv[6:8]
     ca, sa, cb, sb, half_arm = kin.curv[8], kin.curv[9], kin.curv[10], kin.curv[11], kin.curv[12]
     thd, bd = qbd[2], qbd[2] + qbd[3]
     l = kin.pos[8:10]
     k_Ax, k_Az = -c * ca * thd**2, -c * sa * thd**2
-    ld = matvec(kin.jac[8:10], qbd)
-    Wd_x = matvec(kin.jac[jnp.array([4, 6])], qbd)
+    ld = vel[8:10]
+    Wd_x = jnp.stack([vel[4], vel[6]])
     k_l = ((k_Az - h1 * k_Ax + 2 * ld * thd * (sa - h1 * ca) - h2 * Wd_x**2) / D
            + l * thd**2)
     k_Wx = k_Ax + k_l * sa + 2 * ld * ca * thd - l * sa * thd**2
@@ -279,7 +290,7 @@ def with_rates(params: Params, ref: StaticRef, kin: Kinematics, q, qbd) -> Kinem
     """The rate-dependent parts of `kin` (velocities, velocity-product accelerations, strut
     forces, normal loads, tread speeds) for new chassis rates qbd at the same configuration;
     exact, and cheap: the configuration (and its terrain lookups) is reused."""
-    vel = matvec(kin.jac, qbd)
+    vel = _velocities(kin.jac, qbd)
     l, ld = kin.pos[8:10], vel[8:10]
     K = jnp.stack([params.K_F, params.K_R])
     C = jnp.stack([params.C_F, params.C_R])
@@ -287,7 +298,7 @@ def with_rates(params: Params, ref: StaticRef, kin: Kinematics, q, qbd) -> Kinem
     f_strut = K * d - C * ld
     a = ref.theta0 + q[2]
     F_z = _smooth_positive(f_strut * jnp.cos(a) + params.m_w * params.g)
-    return dataclasses.replace(kin, vel=vel, kappa=_kappa(kin, qbd), strut_force=f_strut,
+    return dataclasses.replace(kin, vel=vel, kappa=_kappa(kin, qbd, vel), strut_force=f_strut,
                                compression=d, normal_load=F_z,
                                tread_speed=jnp.stack([vel[4], vel[6]]))
 
@@ -312,21 +323,46 @@ def _body_masses(params: Params):
 
 
 def mass_matrix(params: Params, kin: Kinematics):
-    """(4, 4) mass matrix of q_b = (X, Z, theta, psi), wheel masses included."""
-    m = _body_masses(params)
-    Jp = kin.jac[:8].reshape(4, 2, 4)
-    M = sum(m[k] * Jp[k, i][:, None] * Jp[k, i][None, :] for k in range(4) for i in range(2))
-    e_theta = jnp.array([0.0, 0.0, 1.0, 0.0], dtype=M.dtype)
-    e_arm = jnp.array([0.0, 0.0, 1.0, 1.0], dtype=M.dtype)
-    return M + params.J0 * jnp.outer(e_theta, e_theta) + params.J_arm * jnp.outer(e_arm, e_arm)
+    """(4, 4) mass matrix of q_b = (X, Z, theta, psi), wheel masses included:
+    sum_k m_k J_k^T J_k + J0 e_theta e_theta^T + J_arm e_arm e_arm^T over the point masses k
+    (chassis CoM, arm CoM, two wheel centres), written from the structure of their Jacobians
+    (`kinematics`): the chassis CoM's rows are the unit vectors of X and Z, the arm CoM's are
+    (1, 0, s, s) and (0, 1, c, c) with (s, c) = L/2 (-sin b, cos b), and no wheel row has a
+    psi entry. The dense sum multiplied every structural zero (XLA keeps x * 0 for floats)
+    and was 10% of an open-loop step; `tests/test_physics.py` checks the two agree."""
+    m0, ma, mw = params.m0, params.m_arm, params.m_w
+    s, c = kin.jac[2, 2], kin.jac[3, 2]
+    w = [kin.jac[r] for r in range(4, 8)]  # the wheel centres' rows (their psi entries are 0)
+    W = {(i, j): sum(row[i] * row[j] for row in w) for i in range(3) for j in range(i, 3)}
+    arm_inertia = params.J_arm + ma * (s * s + c * c)
+    M00 = m0 + ma + mw * W[0, 0]
+    M01 = mw * W[0, 1]
+    M02 = ma * s + mw * W[0, 2]
+    M03 = ma * s
+    M11 = m0 + ma + mw * W[1, 1]
+    M12 = ma * c + mw * W[1, 2]
+    M13 = ma * c
+    M22 = params.J0 + arm_inertia + mw * W[2, 2]
+    return jnp.stack([jnp.stack([M00, M01, M02, M03]),
+                      jnp.stack([M01, M11, M12, M13]),
+                      jnp.stack([M02, M12, M22, arm_inertia]),
+                      jnp.stack([M03, M13, arm_inertia, arm_inertia])])
 
 
 def bias_forces(params: Params, kin: Kinematics):
-    """(4,) Coriolis/centripetal terms plus gravity: sum_k m_k J_k^T (kappa_k + g e_z)."""
-    m = _body_masses(params)
-    Jp = kin.jac[:8].reshape(4, 2, 4)
-    acc = kin.kappa[:8].reshape(4, 2) + jnp.stack([jnp.zeros_like(params.g), params.g])
-    return sum(m[k] * acc[k, i] * Jp[k, i] for k in range(4) for i in range(2))
+    """(4,) Coriolis/centripetal terms plus gravity: sum_k m_k J_k^T (kappa_k + g e_z), with
+    the Jacobians' structure used as in `mass_matrix`."""
+    m0, ma, mw, g = params.m0, params.m_arm, params.m_w, params.g
+    s, c = kin.jac[2, 2], kin.jac[3, 2]
+    k = kin.kappa
+    acc_arm_x, acc_arm_z = k[2], k[3] + g
+    acc = [k[4], k[5] + g, k[6], k[7] + g]  # wheel centres: x, z of front, then rear
+    w = [sum(acc[r] * kin.jac[4 + r, i] for r in range(4)) for i in range(3)]
+    arm_pitch = ma * (s * acc_arm_x + c * acc_arm_z)
+    return jnp.stack([m0 * k[0] + ma * acc_arm_x + mw * w[0],
+                      m0 * (k[1] + g) + ma * acc_arm_z + mw * w[1],
+                      arm_pitch + mw * w[2],
+                      arm_pitch])
 
 
 def strut_forces(kin: Kinematics):

@@ -4,6 +4,7 @@ with float64."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 import jax
@@ -79,6 +80,24 @@ def test_vmap_equals_python_loop(batched):
     # The batch members really differ (a batching bug could not hide behind equal rows).
     assert np.abs(loop[0] - loop[1]).max() > 1e-6
 
+
+
+def test_chunked_batch_equals_the_whole_batch():
+    """rover_jax.devices.in_chunks: a batch run in chunks (here 2 chunks of 3) equals the same
+    batch run at once, to the Newton tolerance at which the chunks' loops may stop apart."""
+    from rover_jax.devices import in_chunks
+
+    params = _stack([_unstack(BATCH["params"], i) for i in (0, 1, 2, 2, 1, 0)])
+    params = dataclasses.replace(params, C_x=params.C_x * jnp.linspace(0.8, 1.2, 6))
+    whole = jax.vmap(_final_state, in_axes=(0, None, None, None))
+    args = (params, SINGLE["terrain"], SINGLE["state0"], SINGLE["u"])
+    chunked = in_chunks(whole, (True, False, False, False), chunk=3)
+    out, ref = jax.jit(chunked)(*args), jax.jit(whole)(*args)
+    assert out.shape == (6, 12)
+    np.testing.assert_allclose(np.asarray(out), np.asarray(ref), rtol=1e-9, atol=1e-9)
+    assert np.abs(np.asarray(ref[0] - ref[5])).max() > 1e-6  # the rows differ
+    # A chunk that does not divide the batch leaves the function as it is.
+    assert in_chunks(whole, (True, False, False, False), chunk=4)(*args).shape == (6, 12)
 
 def test_jitted_rollout_traces_once_for_new_values():
     rollout_final(*[SINGLE[k] for k in ORDER])

@@ -100,6 +100,37 @@ def test_mass_matrix_symmetric_positive_definite():
     assert eig.min() > 0.1, eig.min()  # the smallest inertia is the arm's, ~1.7 kg m^2
 
 
+
+def _dense_mass_and_bias(p, kin):
+    """M and the bias forces as the plain sums over the four point masses, every Jacobian
+    entry included (what model.mass_matrix and model.bias_forces write out by structure)."""
+    m = jnp.stack([p.m0, p.m_arm, p.m_w, p.m_w])
+    Jp = kin.jac[:8].reshape(4, 2, 4)
+    acc = kin.kappa[:8].reshape(4, 2) + jnp.stack([0.0 * p.g, p.g])
+    e_theta, e_arm = jnp.array([0.0, 0.0, 1.0, 0.0]), jnp.array([0.0, 0.0, 1.0, 1.0])
+    M = (sum(m[k] * jnp.outer(Jp[k, i], Jp[k, i]) for k in range(4) for i in range(2))
+         + p.J0 * jnp.outer(e_theta, e_theta) + p.J_arm * jnp.outer(e_arm, e_arm))
+    return M, sum(m[k] * acc[k, i] * Jp[k, i] for k in range(4) for i in range(2))
+
+
+def test_structured_mass_matrix_and_bias_equal_the_dense_sums():
+    q, qd = _random_configurations(8, seed=5)
+    q = q.at[:, 0].set(jnp.linspace(0.4, 3.3, 8))  # wheels on the sine's slopes
+    p = rover_jax.paper_params(m_w=7.0, m_arm=9.0)  # every mass well away from zero
+
+    @jax.jit
+    def both(q, qd):
+        kin = model.kinematics(p, REF, SINE, q, qd)
+        return (model.mass_matrix(p, kin), model.bias_forces(p, kin)), _dense_mass_and_bias(p, kin)
+
+    for i in range(q.shape[0]):
+        (M, b), (M_dense, b_dense) = both(q[i], qd[i])
+        np.testing.assert_allclose(np.asarray(M), np.asarray(M_dense), rtol=0,
+                                   atol=1e-13 * float(jnp.max(jnp.abs(M_dense))))
+        np.testing.assert_allclose(np.asarray(b), np.asarray(b_dense), rtol=0,
+                                   atol=1e-13 * float(jnp.max(jnp.abs(b_dense))))
+        assert float(jnp.min(jnp.abs(b_dense[:3]))) > 1e-3  # the rows are exercised
+
 @jax.jit
 def _kinematics_both(q, qd):
     hand = model.kinematics(P, REF, SINE, q, qd)
