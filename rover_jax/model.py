@@ -209,11 +209,10 @@ def _finish(params, ref, terrain, q, qbd, pos, jac, curv) -> Kinematics:
 def _velocities(jac, qbd):
     """(10,) point velocities jac @ qbd, with the Jacobian's structure used as in
     `mass_matrix` (unit rows for the chassis CoM, no psi entry in the wheel and strut rows)."""
-    thd3 = (qbd[0], qbd[1], qbd[2])
     arm = qbd[2] + qbd[3]
-    rows = [sum(jac[r, j] * thd3[j] for j in range(3)) for r in range(4, 10)]
-    return jnp.stack([qbd[0], qbd[1], qbd[0] + jac[2, 2] * arm, qbd[1] + jac[3, 2] * arm]
-                     + rows)
+    rows = jac[4:10, 0] * qbd[0] + jac[4:10, 1] * qbd[1] + jac[4:10, 2] * qbd[2]
+    return jnp.concatenate([jnp.stack([qbd[0], qbd[1], qbd[0] + jac[2, 2] * arm,
+                                       qbd[1] + jac[3, 2] * arm]), rows])
 
 
 def _kappa(kin: Kinematics, qbd, vel):
