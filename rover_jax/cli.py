@@ -125,11 +125,16 @@ def main(argv=None) -> int:
     if run is None:
         parser.print_help(sys.stderr)
         return 2
-    from .devices import expose_cpu_cores, prefer_fast_compile
+    from .devices import chunk_size, expose_cpu_cores, prefer_fast_compile
 
     prefer_fast_compile(compile_bound=args.command in COMPILE_BOUND_COMMANDS)
     if args.command in BATCH_COMMANDS:
         expose_cpu_cores()
+    try:
+        chunk_size()  # a malformed ROVER_JAX_CHUNK stops the command before any work
+    except ValueError as err:
+        print(f"rover-jax: error: {err}", file=sys.stderr)
+        return 2
     bad_input = _bad_input_errors()
     enable_compilation_cache()
     try:

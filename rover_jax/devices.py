@@ -124,8 +124,9 @@ def per_device(fn, batched: tuple[bool, ...], devices=None):
     """fn with each local device running it on its own slice of the batch (`jax.shard_map`
     over a one-axis mesh): `batched` flags the arguments whose leading axis is the batch (the
     others are replicated), and every output must carry the batch axis first. With a single
-    device, or a batch the devices do not divide (seen at call time), fn itself. Each device
-    runs a large slice in chunks (`in_chunks`).
+    device, or a batch the devices do not divide (seen at call time), fn in chunks
+    (`in_chunks`: only a batch that is a multiple of the chunk and larger than it is split),
+    as each device's slice is.
 
     Why not just jit with sharded inputs: the rollouts' Newton loops stop when every lane of
     the batch has converged, and under automatic partitioning that test is global, so the
@@ -151,14 +152,19 @@ def per_device(fn, batched: tuple[bool, ...], devices=None):
     return call
 
 
-
 # Rovers per chunk inside one device (`in_chunks`); ROVER_JAX_CHUNK=0 turns chunking off.
 CHUNK = 512
 
 
 def chunk_size() -> int:
+    """ROVER_JAX_CHUNK (a non-negative integer; 0: no chunks), CHUNK when it is unset."""
     wanted = os.environ.get("ROVER_JAX_CHUNK", "").strip()
-    return int(wanted) if wanted.isdigit() else CHUNK
+    if not wanted:
+        return CHUNK
+    if not wanted.isdigit():
+        raise ValueError(f"ROVER_JAX_CHUNK={wanted!r}: expected a non-negative integer "
+                         "(rovers per chunk, 0 for none)")
+    return int(wanted)
 
 
 def in_chunks(fn, batched: tuple[bool, ...], chunk: int | None = None):

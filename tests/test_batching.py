@@ -81,7 +81,6 @@ def test_vmap_equals_python_loop(batched):
     assert np.abs(loop[0] - loop[1]).max() > 1e-6
 
 
-
 def test_chunked_batch_equals_the_whole_batch():
     """rover_jax.devices.in_chunks: a batch run in chunks (here 2 chunks of 3) equals the same
     batch run at once, to the Newton tolerance at which the chunks' loops may stop apart."""
@@ -90,14 +89,24 @@ def test_chunked_batch_equals_the_whole_batch():
     params = _stack([_unstack(BATCH["params"], i) for i in (0, 1, 2, 2, 1, 0)])
     params = dataclasses.replace(params, C_x=params.C_x * jnp.linspace(0.8, 1.2, 6))
     whole = jax.vmap(_final_state, in_axes=(0, None, None, None))
+    seen = []  # the batch each traced call of the inner function gets
+
+    def counted(p, *rest):
+        seen.append(p.C_x.shape[0])
+        return whole(p, *rest)
+
     args = (params, SINGLE["terrain"], SINGLE["state0"], SINGLE["u"])
-    chunked = in_chunks(whole, (True, False, False, False), chunk=3)
-    out, ref = jax.jit(chunked)(*args), jax.jit(whole)(*args)
+    flags = (True, False, False, False)
+    out, ref = jax.jit(in_chunks(counted, flags, chunk=3))(*args), jax.jit(whole)(*args)
+    assert seen == [3]  # it really ran in chunks of 3
     assert out.shape == (6, 12)
     np.testing.assert_allclose(np.asarray(out), np.asarray(ref), rtol=1e-9, atol=1e-9)
     assert np.abs(np.asarray(ref[0] - ref[5])).max() > 1e-6  # the rows differ
     # A chunk that does not divide the batch leaves the function as it is.
-    assert in_chunks(whole, (True, False, False, False), chunk=4)(*args).shape == (6, 12)
+    seen.clear()
+    assert jax.eval_shape(in_chunks(counted, flags, chunk=4), *args).shape == (6, 12)
+    assert seen == [6]
+
 
 def test_jitted_rollout_traces_once_for_new_values():
     rollout_final(*[SINGLE[k] for k in ORDER])

@@ -100,7 +100,6 @@ def test_mass_matrix_symmetric_positive_definite():
     assert eig.min() > 0.1, eig.min()  # the smallest inertia is the arm's, ~1.7 kg m^2
 
 
-
 def _dense_mass_and_bias(p, kin):
     """M and the bias forces as the plain sums over the four point masses, every Jacobian
     entry included (what model.mass_matrix and model.bias_forces write out by structure)."""
@@ -130,6 +129,7 @@ def test_structured_mass_matrix_and_bias_equal_the_dense_sums():
         np.testing.assert_allclose(np.asarray(b), np.asarray(b_dense), rtol=0,
                                    atol=1e-13 * float(jnp.max(jnp.abs(b_dense))))
         assert float(jnp.min(jnp.abs(b_dense[:3]))) > 1e-3  # the rows are exercised
+
 
 @jax.jit
 def _kinematics_both(q, qd):
