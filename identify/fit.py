@@ -34,7 +34,7 @@ from .data import build_segments, check_logs, terrain_for_log
 from .jacobian import gram, restrict, rmatvec, scale_rows
 from .problem import Problem, StatesOnly
 from .rovers import RoverID
-from .solvers import levenberg_marquardt, optax_then_lbfgs
+from .solvers import column_floor, levenberg_marquardt, optax_then_lbfgs
 from .uncertainty import Uncertainty, gauss_newton_uncertainty
 
 DEFAULT_FIT = rovers_mod.PLANAR.default_fit  # the four-wheel rover's: rovers.FOUR_WHEEL
@@ -257,8 +257,7 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
             # first cost evaluation then reuses), with the Levenberg-Marquardt floor for
             # columns the data hardly see.
             _, J = f(x_init)
-            d = np.diag(gram(restrict(J, rows, free)))
-            scale = np.sqrt(np.maximum(d, 1e-12 * max(float(d.max()), 1e-300)))
+            scale = np.sqrt(column_floor(np.diag(gram(restrict(J, rows, free)))))
             out = optax_then_lbfgs(value_and_grad, x_init, free, scale=scale,
                                    lbfgs_steps=_LBFGS_STEPS_PER_ITERATION * iters,
                                    progress=progress)

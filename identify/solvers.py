@@ -38,6 +38,13 @@ def _restrict(r, J, rows, free):
     return (r if rows is None else r[rows]), restrict(J, rows, free)
 
 
+def column_floor(d):
+    """The squared column norms d (the Gram matrix's diagonal) floored at 1e-12 of the largest:
+    the Levenberg-Marquardt damping and the L-BFGS Jacobi scaling both divide by them, and a
+    column the data hardly see must not make either singular."""
+    return np.maximum(d, 1e-12 * max(float(np.max(d)), 1e-300))
+
+
 def levenberg_marquardt(residual_and_jacobian: Callable, residual: Callable, x0: np.ndarray,
                         free: np.ndarray, rows: np.ndarray | None = None, max_iter: int = 50,
                         ftol: float = 1e-6, xtol: float = 1e-9, progress: Callable | None = None
@@ -64,8 +71,7 @@ def levenberg_marquardt(residual_and_jacobian: Callable, residual: Callable, x0:
     for it in range(1, max_iter + 1):
         A = gram(J)
         g = rmatvec(J, r)
-        d = np.diag(A).copy()
-        d = np.maximum(d, 1e-12 * max(float(d.max()), 1e-300))
+        d = column_floor(np.diag(A))
         while True:
             try:
                 step = -np.linalg.solve(A + lam * np.diag(d), g)
