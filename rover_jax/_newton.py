@@ -9,6 +9,11 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from jax.ad_checkpoint import checkpoint_name
+
+# Name of the converged iterates (`checkpoint_name`): a checkpointed rollout interval saves
+# them for reverse mode instead of re-running the loops (see rover_jax.rollout).
+SOLVED = "solved_iterate"
 
 
 def safeguarded_newton(residual, args, lo, hi, guess, iterations: int):
@@ -58,6 +63,6 @@ def safeguarded_newton(residual, args, lo, hi, guess, iterations: int):
     w0 = jnp.clip(jax.lax.stop_gradient(guess), lo, hi)
     _, w, _, _, _, _ = jax.lax.while_loop(
         unfinished, body, (0, w0, lo, hi, 2.0 * (hi - lo), False))
-    w = jax.lax.stop_gradient(w)
+    w = checkpoint_name(jax.lax.stop_gradient(w), SOLVED)
     r, dr = jax.jvp(lambda x: residual(x, args), (w,), (ones,))
     return w - r / jax.lax.stop_gradient(dr)

@@ -26,8 +26,10 @@ from typing import Callable
 
 import jax
 import jax.numpy as jnp
+from jax.ad_checkpoint import checkpoint_name
 
 from . import model
+from ._newton import SOLVED
 from .model import State
 from .tyre import longitudinal_force
 
@@ -109,7 +111,7 @@ def solve_spin(params, kin, law, command, base, h, guess, classic=False,
 
     w0 = jnp.clip(jax.lax.stop_gradient(guess), lo, hi)
     _, w, _, _, _ = jax.lax.while_loop(unfinished, body, (0, w0, lo, hi, False))
-    w = jax.lax.stop_gradient(w)
+    w = checkpoint_name(jax.lax.stop_gradient(w), SOLVED)
     # One differentiable Newton step from the solution: exact first derivatives (implicit
     # function theorem), since the residual vanishes there.
     r, dr = jax.jvp(lambda x: residual(x, args, base, h), (w,), (ones,))

@@ -19,7 +19,9 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+from jax.ad_checkpoint import checkpoint_name
 
+from ._newton import SOLVED
 from .params import Params
 from .terrain import Terrain, friction_scale, height, height_taylor
 from .tyre import longitudinal_force
@@ -89,7 +91,7 @@ def local_terrain(params: Params, ref: StaticRef, terrain: Terrain, qb):
         return x_new.astype(A_x.dtype)  # a float64 terrain under a float32 rover
 
     x_c = jax.lax.fori_loop(0, _CONTACT_READS - 1, better_contact, A_x)
-    x_c = jax.lax.stop_gradient(x_c)
+    x_c = checkpoint_name(jax.lax.stop_gradient(x_c), SOLVED)
     return (x_c,) + taylor(x_c)
 
 

@@ -10,7 +10,9 @@ steps an actuator law turns the held command into torques at every stage (see
 every `record_every`-th interval.
 
 Reverse mode re-computes each interval from its starting state (`jax.checkpoint`), so the
-memory of a gradient is one state per interval rather than every stage of every step.
+memory of a gradient is one state per interval rather than every stage of every step, plus
+the iterates the interval's loops converged to, which the recomputation reuses rather than
+re-running the loops (`_SAVE_SOLVED`).
 
 The same rollout serves every rover: a `Rover` names the step of each scheme, the reference
 its steps need (the planar static equilibrium), its measured channels, its initial state and
@@ -27,6 +29,7 @@ import jax
 import jax.numpy as jnp
 
 from . import model
+from ._newton import SOLVED
 from .actuators import OpenLoop
 from .integrators import SCHEMES
 from .logs import PLANAR_INPUTS, PLANAR_OUTPUTS
@@ -54,6 +57,14 @@ class Rover:
     default_law: Callable
     inputs: tuple = ()
     outputs: tuple = ()
+
+
+# Reverse mode re-runs an interval from its starting state but keeps the iterates its loops
+# converged to (the spin rates' Newton solves, the contact abscissae: 16 numbers an interval
+# on the planar rover), so the recomputation skips the loops. Measured (2-core AMD, float32,
+# batch 64, 100 steps, alternating with the code before): the closed-loop gradient 1.03-1.06x
+# faster, the open-loop one 1.06x; a 20 s gradient of 64 rovers needs 0.13 GB, not 0.06.
+_SAVE_SOLVED = jax.checkpoint_policies.save_only_these_names(SOLVED)
 
 
 @jax.tree_util.register_dataclass
@@ -153,7 +164,7 @@ def rollout(params: Params, terrain: Terrain, state0: State, inputs: Inputs, *,
         return (state, pstate), command
 
     if checkpoint:
-        interval = jax.checkpoint(interval)
+        interval = jax.checkpoint(interval, policy=_SAVE_SOLVED)
 
     def group(carry, xs):
         if record_every == 1:  # no scan of length one (see `interval`)

@@ -8,6 +8,7 @@ are one vector, inputs and terrain are arguments, so every scenario reuses the c
 from __future__ import annotations
 
 import jax
+import jax.extend.core
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -136,3 +137,24 @@ def test_vmap_of_grad_equals_grad_of_vmap(batched_value_and_grad):
     np.testing.assert_allclose(np.asarray(vmap_of_grad), np.asarray(grad_of_vmap),
                                rtol=1e-10, atol=0)
     assert np.min(np.abs(np.diff(np.asarray(vmap_of_grad)[:, 3]))) > 0  # rows differ
+
+
+def _loops(jaxpr) -> int:
+    """Number of while loops (fori_loop included) in a closed jaxpr, nested ones counted."""
+    count = 0
+    for eqn in jaxpr.eqns:
+        count += eqn.primitive.name == "while"
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            count += _loops(sub)
+    return count
+
+
+def test_reverse_mode_does_not_rerun_the_solver_loops():
+    """The checkpointed interval saves the iterates its loops converged to (the spin rates'
+    Newton solves, the contact abscissae), so the gradient's program holds the loops once,
+    as the forward's does; without the policy the recomputation holds each a second time."""
+    u = MODERATE[:4]
+    forward = jax.make_jaxpr(loss)(_theta(1.0), u, SINE).jaxpr
+    backward = jax.make_jaxpr(jax.grad(loss))(_theta(1.0), u, SINE).jaxpr
+    assert _loops(forward) > 0
+    assert _loops(backward) == _loops(forward), (_loops(backward), _loops(forward))
