@@ -140,7 +140,7 @@ def test_vmap_of_grad_equals_grad_of_vmap(batched_value_and_grad):
 
 
 def _loops(jaxpr) -> int:
-    """Number of while loops (fori_loop included) in a closed jaxpr, nested ones counted."""
+    """Number of while loops (fori_loop included) in a jaxpr, nested ones counted."""
     count = 0
     for eqn in jaxpr.eqns:
         count += eqn.primitive.name == "while"
