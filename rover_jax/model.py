@@ -217,17 +217,15 @@ def _velocities(jac, qbd):
                                        qbd[1] + jac[3, 2] * arm]), rows])
 
 
-def _kappa(kin: Kinematics, qbd, vel):
+def _kappa(kin: Kinematics, qbd, ld, Wd_x):
     """Velocity-product accelerations (the acceleration of every point with q'' = 0) for
-    rates qbd (point velocities vel) at the configuration of `kin`; derivation in
-    `kinematics`."""
+    rates qbd (strut length rates ld, wheel centres' x velocities Wd_x) at the configuration
+    of `kin`; derivation in `kinematics`."""
     c, h1, h2, D = kin.curv[0:2], kin.curv[2:4], kin.curv[4:6], kin.curv[6:8]
     ca, sa, cb, sb, half_arm = kin.curv[8], kin.curv[9], kin.curv[10], kin.curv[11], kin.curv[12]
     thd, bd = qbd[2], qbd[2] + qbd[3]
     l = kin.pos[8:10]
     k_Ax, k_Az = -c * ca * thd**2, -c * sa * thd**2
-    ld = vel[8:10]
-    Wd_x = jnp.stack([vel[4], vel[6]])
     k_l = ((k_Az - h1 * k_Ax + 2 * ld * thd * (sa - h1 * ca) - h2 * Wd_x**2) / D
            + l * thd**2)
     k_Wx = k_Ax + k_l * sa + 2 * ld * ca * thd - l * sa * thd**2
@@ -293,15 +291,16 @@ def with_rates(params: Params, ref: StaticRef, kin: Kinematics, q, qbd) -> Kinem
     exact, and cheap: the configuration (and its terrain lookups) is reused."""
     vel = _velocities(kin.jac, qbd)
     l, ld = kin.pos[8:10], vel[8:10]
+    tread = jnp.stack([vel[4], vel[6]])  # the wheel centres' x velocities
     K = jnp.stack([params.K_F, params.K_R])
     C = jnp.stack([params.C_F, params.C_R])
     d = jnp.stack([params.l_nF, params.l_nR]) - l
     f_strut = K * d - C * ld
     a = ref.theta0 + q[2]
     F_z = _smooth_positive(f_strut * jnp.cos(a) + params.m_w * params.g)
-    return dataclasses.replace(kin, vel=vel, kappa=_kappa(kin, qbd, vel), strut_force=f_strut,
-                               compression=d, normal_load=F_z,
-                               tread_speed=jnp.stack([vel[4], vel[6]]))
+    return dataclasses.replace(kin, vel=vel, kappa=_kappa(kin, qbd, ld, tread),
+                               strut_force=f_strut, compression=d, normal_load=F_z,
+                               tread_speed=tread)
 
 
 def radii(params: Params):

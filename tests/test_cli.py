@@ -142,7 +142,6 @@ def test_bad_input_exits_2_with_one_line(tmp_path, capsys, case):
     assert not [p for p in os.listdir(tmp_path) if p.startswith("out")]
 
 
-
 def test_malformed_chunk_size_exits_2_with_one_line(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("ROVER_JAX_CHUNK", "off")
     target = tmp_path / "out.csv"
@@ -151,6 +150,7 @@ def test_malformed_chunk_size_exits_2_with_one_line(tmp_path, capsys, monkeypatc
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and "ROVER_JAX_CHUNK" in lines[0], lines
     assert not target.exists()
+
 
 def test_argparse_errors_exit_2(capsys):
     for argv in (["simulate", "--duration", "abc"], ["no-such-command"],
