@@ -209,12 +209,12 @@ def task(kin: model.Kinematics, q, qd):
     The end effector is at distance L along the arm and the arm CoM at L/2, so
     z_ee = 2 z_arm - z_c: its Jacobian and velocity-product term come from the model's own.
     """
-    z_ee = 2.0 * kin.pos[3] - kin.pos[1]
-    x = jnp.stack([kin.pos[0], q[2], z_ee])
+    pos, jac, kappa = model.unstack(kin.pos), model.unstack(kin.jac), model.unstack(kin.kappa)
+    z_ee = 2.0 * pos[3] - pos[1]
+    x = jnp.stack([pos[0], model.unstack(q)[2], z_ee])
     e_theta = jnp.array([0.0, 0.0, 1.0, 0.0], kin.jac.dtype)
-    J = jnp.stack([kin.jac[0], e_theta, 2.0 * kin.jac[3] - kin.jac[1]])
-    Jd_qd = jnp.stack([kin.kappa[0], jnp.zeros_like(kin.kappa[0]),
-                       2.0 * kin.kappa[3] - kin.kappa[1]])
+    J = jnp.stack([jac[0], e_theta, 2.0 * jac[3] - jac[1]])
+    Jd_qd = jnp.stack([kappa[0], jnp.zeros_like(kappa[0]), 2.0 * kappa[3] - kappa[1]])
     return x, J, Jd_qd
 
 
@@ -228,8 +228,10 @@ def generalised_inverse(J, H, inverse: str = "consistent"):
         P = mm(J.T, solve_small(mm(J, J.T), jnp.eye(3, dtype=J.dtype)))
         return P, jnp.zeros((4,), J.dtype)
     if inverse == "consistent":
-        A_inv = solve_small(jnp.concatenate([J, H[1:2]], axis=0), jnp.eye(4, dtype=J.dtype))
-        return A_inv[:, :3], A_inv[:, 3]
+        H_Z = model.unstack(H)[1]
+        A_inv = solve_small(jnp.concatenate([J, H_Z[None]], axis=0), jnp.eye(4, dtype=J.dtype))
+        P, p = jnp.split(A_inv, [3], axis=1)
+        return P, p[:, 0]
     raise ValueError(f"unknown inverse '{inverse}' (known: consistent, paper)")
 
 
@@ -251,8 +253,8 @@ def task_model(H, C, G, J, Jd_qd, inverse: str = "consistent") -> TaskModel:
     W = solve_small(Gamma_JT, Gamma)
     Hp = mm(H, p)
     H_t = mm(mm(W, H), P)
-    C_t = mm(W, C - Hp * C[1]) - mm(H_t, Jd_qd)
-    G_t = mm(W, G - Hp * G[1])
+    C_t = mm(W, C - Hp * model.unstack(C)[1]) - mm(H_t, Jd_qd)
+    G_t = mm(W, G - Hp * model.unstack(G)[1])
     return TaskModel(H_t, C_t, G_t, Gamma_JT)
 
 
@@ -270,7 +272,7 @@ def layer1(params: Params, ref: StaticRef, terrain: Terrain, gains: Gains, state
     """Q_act (3,) at the measured state, with the kinematics and task it used."""
     kin, H, C, G = controller_model(params, ref, terrain, state.q, state.qd)
     x, J, Jd_qd = task(kin, state.q, state.qd)
-    xd = mm(J, state.qd[:4])
+    xd = mm(J, jnp.split(state.qd, [4])[0])
     tm = task_model(H, C, G, J, Jd_qd, inverse)
     return impedance_force(gains, tm, x, xd, x_d, xd_d, xdd_d), kin, x, xd
 
@@ -281,18 +283,19 @@ def layer1(params: Params, ref: StaticRef, terrain: Terrain, gains: Gains, state
 def traction_matrix(params: Params, kin: model.Kinematics):
     """B (2,2) of eq 61 from the model's kinematics: column i is the (force on X, moment on
     theta) of a unit traction at wheel i, through its wheel centre plus the motor reaction
-    R_i (T_i = R_i F_i at the slip equilibrium), i.e. traction_forces + motor_forces."""
-    cols = jnp.stack([model.traction_forces(kin, jnp.eye(2, dtype=kin.jac.dtype)[i])
-                      + model.motor_forces(model.radii(params)[i] * jnp.eye(2, dtype=kin.jac.dtype)[i],
-                                           jnp.zeros((), kin.jac.dtype))
-                      for i in range(2)], axis=1)
-    return cols[jnp.array([0, 2])]
+    R_i (T_i = R_i F_i at the slip equilibrium), i.e. traction_forces + motor_forces: the X
+    and theta entries of the wheel centre's x row of the Jacobian, plus R_i on theta."""
+    J = model.entries(kin.jac)
+    R_F, R_R = model.unstack(model.radii(params))
+    return jnp.stack([jnp.stack([J[4][0], J[6][0]]),
+                      jnp.stack([J[4][2] + R_F, J[6][2] + R_R])])
 
 
 def condition_number(B):
     """2-norm condition number of a 2x2 matrix (closed form)."""
     fro2 = jnp.sum(B * B)
-    det = B[0, 0] * B[1, 1] - B[0, 1] * B[1, 0]
+    (B00, B01), (B10, B11) = model.entries(B)
+    det = B00 * B11 - B01 * B10
     disc = jnp.sqrt(jnp.maximum(fro2 * fro2 - 4.0 * det * det, 0.0))
     return (fro2 + disc) / (2.0 * jnp.abs(det) + 1e-300)
 
@@ -309,8 +312,9 @@ def traction_split(B, F_X, tau_theta, normal_load, split_damping):
     """
     s = normal_load / jnp.sum(normal_load)
     n = jnp.array([1.0, -1.0], B.dtype)
-    b0s, b0n = mm(B[0], s), mm(B[0], n)
-    b1s, b1n = mm(B[1], s), mm(B[1], n)
+    B0, B1 = model.unstack(B)
+    b0s, b0n = mm(B0, s), mm(B0, n)
+    b1s, b1n = mm(B1, s), mm(B1, n)
     beta = b1n - b1s * b0n / b0s
     r = tau_theta - b1s * F_X / b0s
     delta = beta * r / (beta * beta + split_damping**2)
@@ -338,13 +342,14 @@ def make_policy(gains: Gains, trajectory: Trajectory, config: ControllerConfig, 
                                   config.inverse)
         B = traction_matrix(params, kin)
         cond_B = condition_number(B)
-        F_raw = traction_split(B, Q_act[0], Q_act[1], kin.normal_load, config.split_damping)
+        F_X, tau_theta, tau_arm = model.unstack(Q_act)
+        F_raw = traction_split(B, F_X, tau_theta, kin.normal_load, config.split_damping)
         limit = config.friction_use * kin.mu * kin.normal_load
         torque_limit = config.T_max / model.radii(params)
         F_des = jnp.clip(F_raw, -jnp.minimum(limit, torque_limit), jnp.minimum(limit, torque_limit))
-        F_meas = model.tyre_traction(params, kin, state.qd[4:])
+        omega = jnp.split(state.qd, [4])[1]
+        F_meas = model.tyre_traction(params, kin, omega)
         R, J_w = model.radii(params), model.wheel_inertias(params)
-        omega = state.qd[4:]
         if config.sensor == "estimator":
             # Eq 35-36 once per period: F^ = (T - J_w w')/R with w' the backward difference of
             # the measured spin rates over the last period and T the torque held over it.
@@ -366,7 +371,7 @@ def make_policy(gains: Gains, trajectory: Trajectory, config: ControllerConfig, 
             sq_error=stats.sq_error + e * e * dt,
             periods=stats.periods + 1.0,
             prev_force=F_des, prev_torque=torque, prev_omega=omega)
-        cmd = Command(force=F_des, tau_arm=Q_act[2], torque=torque, t=t, cond_B=cond_B,
+        cmd = Command(force=F_des, tau_arm=tau_arm, torque=torque, t=t, cond_B=cond_B,
                       x=x, x_d=x_d)
         return cmd, stats
 

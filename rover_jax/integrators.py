@@ -195,7 +195,7 @@ def imex_step(params, ref, terrain, law, command, state: State, dt, classic: boo
     slip equilibrium (after a command change) sees the new tractions, not the old ones.
     """
     q, qd = state.q, state.qd
-    qbd_n, w_n = qd[:4], qd[4:]
+    qbd_n, w_n = jnp.split(qd, [4])
     h = _GAMMA * dt
     tau_arm = law.arm_torque(command)
 
@@ -234,7 +234,7 @@ def imex_step(params, ref, terrain, law, command, state: State, dt, classic: boo
     init = (jnp.zeros_like(qd), zero4, r1, jnp.zeros_like(w_n), w_n)
     _, (qs, dqs) = jax.lax.scan(stage, init, coeffs, unroll=_UNROLL_STAGES)
     # Stage 3 is the new state (both tableaus are stiffly accurate).
-    return State(qs[1], dqs[1])
+    return State(model.unstack(qs)[1], model.unstack(dqs)[1])
 
 
 def rates(params, ref, terrain, law, command, state: State, classic: bool = False):

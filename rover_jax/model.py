@@ -138,16 +138,32 @@ def strut_lengths_and_points(params: Params, ref: StaticRef, local, qb):
                       W_x[0], W_z[0], W_x[1], W_z[1], l[0], l[1]])
 
 
+def unstack(x, axis: int = 0):
+    """The entries of x along axis, as a list (jnp.split, then squeeze). Unlike indexing
+    x[i] one entry at a time, whose reverse mode pads every entry's cotangent to x's full
+    shape and adds the pads up, split transposes to one concatenate."""
+    n = x.shape[axis]
+    return [jnp.squeeze(p, axis) for p in jnp.split(x, n, axis=axis)]
+
+
+def entries(A):
+    """The entries of a matrix A (last two axes) as nested lists of scalars, A[i][j], by one
+    split (see `unstack`)."""
+    n, m = A.shape[-2:]
+    flat = unstack(A.reshape(A.shape[:-2] + (n * m,)), -1)
+    return [flat[i * m:(i + 1) * m] for i in range(n)]
+
+
 def matvec(A, x):
     """A @ x written out term by term: under vmap XLA's CPU backend turns a batch of tiny
     matrix products into batched dot calls that do not fuse with their neighbours (the mass
     matrix's einsum alone took 11% of a step); elementwise terms fuse."""
-    return sum(A[..., j] * x[j] for j in range(x.shape[0]))
+    return sum(a * xj for a, xj in zip(unstack(A, -1), unstack(x)))
 
 
 def vecmat(x, A):
     """x @ A written out term by term (see `matvec`)."""
-    return sum(x[i] * A[i] for i in range(x.shape[0]))
+    return sum(xi * a for xi, a in zip(unstack(x), unstack(A)))
 
 
 def small_matmul(A, B):
@@ -155,12 +171,12 @@ def small_matmul(A, B):
     vmap one batched 3x4 by 4x4 product ran at 0.8 us a rover, 18% of the kernel time of a
     closed-loop step on one CPU device, where the same terms fuse with their neighbours."""
     if A.ndim == 1 and B.ndim == 1:
-        return sum(A[i] * B[i] for i in range(A.shape[0]))
+        return sum(a * b for a, b in zip(unstack(A), unstack(B)))
     if B.ndim == 1:
         return matvec(A, B)
     if A.ndim == 1:
         return vecmat(A, B)
-    return sum(A[:, j, None] * B[None, j, :] for j in range(A.shape[1]))
+    return sum(a[:, None] * b[None, :] for a, b in zip(unstack(A, 1), unstack(B)))
 
 
 def _smooth_positive(x, eps=_LIFTOFF_EPS):
@@ -201,7 +217,8 @@ def kinematics_autodiff(params: Params, ref: StaticRef, terrain: Terrain, q, qd)
 
 
 def _finish(params, ref, terrain, q, qbd, pos, jac, curv) -> Kinematics:
-    wheel_x = jnp.stack([pos[4], pos[6]])
+    p = unstack(pos)
+    wheel_x = jnp.stack([p[4], p[6]])
     mu = params.mu * friction_scale(terrain, wheel_x)
     zero2 = jnp.zeros((2,), pos.dtype)
     kin = Kinematics(pos, pos, jac, pos, zero2, zero2, zero2, zero2, mu, curv)
@@ -211,28 +228,30 @@ def _finish(params, ref, terrain, q, qbd, pos, jac, curv) -> Kinematics:
 def _velocities(jac, qbd):
     """(10,) point velocities jac @ qbd, with the Jacobian's structure used as in
     `mass_matrix` (unit rows for the chassis CoM, no psi entry in the wheel and strut rows)."""
-    arm = qbd[2] + qbd[3]
-    rows = jac[4:10, 0] * qbd[0] + jac[4:10, 1] * qbd[1] + jac[4:10, 2] * qbd[2]
-    return jnp.concatenate([jnp.stack([qbd[0], qbd[1], qbd[0] + jac[2, 2] * arm,
-                                       qbd[1] + jac[3, 2] * arm]), rows])
+    J, (v_X, v_Z, v_th, v_psi) = entries(jac), unstack(qbd)
+    arm = v_th + v_psi
+    rows = [J[r][0] * v_X + J[r][1] * v_Z + J[r][2] * v_th for r in range(4, 10)]
+    return jnp.stack([v_X, v_Z, v_X + J[2][2] * arm, v_Z + J[3][2] * arm] + rows)
 
 
 def _kappa(kin: Kinematics, qbd, ld, Wd_x):
     """Velocity-product accelerations (the acceleration of every point with q'' = 0) for
     rates qbd (strut length rates ld, wheel centres' x velocities Wd_x) at the configuration
     of `kin`; derivation in `kinematics`."""
-    c, h1, h2, D = kin.curv[0:2], kin.curv[2:4], kin.curv[4:6], kin.curv[6:8]
-    ca, sa, cb, sb, half_arm = kin.curv[8], kin.curv[9], kin.curv[10], kin.curv[11], kin.curv[12]
-    thd, bd = qbd[2], qbd[2] + qbd[3]
-    l = kin.pos[8:10]
+    c, h1, h2, D, rest = jnp.split(kin.curv, [2, 4, 6, 8])
+    ca, sa, cb, sb, half_arm = unstack(rest)
+    _, _, thd, psid = unstack(qbd)
+    bd = thd + psid
+    l = jnp.split(kin.pos, [8])[1]
     k_Ax, k_Az = -c * ca * thd**2, -c * sa * thd**2
     k_l = ((k_Az - h1 * k_Ax + 2 * ld * thd * (sa - h1 * ca) - h2 * Wd_x**2) / D
            + l * thd**2)
     k_Wx = k_Ax + k_l * sa + 2 * ld * ca * thd - l * sa * thd**2
     k_Wz = k_Az - k_l * ca + 2 * ld * sa * thd + l * ca * thd**2
     zero = jnp.zeros_like(thd)
+    (k_Wx0, k_Wx1), (k_Wz0, k_Wz1), (k_l0, k_l1) = unstack(k_Wx), unstack(k_Wz), unstack(k_l)
     return jnp.stack([zero, zero, -half_arm * cb * bd**2, -half_arm * sb * bd**2,
-                      k_Wx[0], k_Wz[0], k_Wx[1], k_Wz[1], k_l[0], k_l[1]])
+                      k_Wx0, k_Wz0, k_Wx1, k_Wz1, k_l0, k_l1])
 
 
 def kinematics(params: Params, ref: StaticRef, terrain: Terrain, q, qd) -> Kinematics:
@@ -245,8 +264,8 @@ def kinematics(params: Params, ref: StaticRef, terrain: Terrain, q, qd) -> Kinem
                   + l theta'^2
     where kappa is the part of the acceleration with q'' = 0.
     """
-    qb, qbd = q[:4], qd[:4]
-    X, Z, theta, psi = qb[0], qb[1], qb[2], qb[3]
+    (qb, _), (qbd, _) = jnp.split(q, [4]), jnp.split(qd, [4])
+    X, Z, theta, psi = unstack(qb)
     x_c, h0, h1c, h2 = local_terrain(params, ref, terrain, qb)
     a = ref.theta0 + theta
     ca, sa = jnp.cos(a), jnp.sin(a)
@@ -277,9 +296,11 @@ def kinematics(params: Params, ref: StaticRef, terrain: Terrain, q, qd) -> Kinem
     J_C = jnp.stack([jnp.stack([one, zero, zero, zero]), jnp.stack([zero, one, zero, zero])])
     J_P = jnp.stack([jnp.stack([one, zero, -half_arm * sb, -half_arm * sb]),
                      jnp.stack([zero, one, half_arm * cb, half_arm * cb])])
-    jac = jnp.concatenate([J_C, J_P, jnp.stack([J_Wx[0], J_Wz[0], J_Wx[1], J_Wz[1]]), J_l])
+    (J_Wx0, J_Wx1), (J_Wz0, J_Wz1) = unstack(J_Wx), unstack(J_Wz)
+    jac = jnp.concatenate([J_C, J_P, jnp.stack([J_Wx0, J_Wz0, J_Wx1, J_Wz1]), J_l])
+    (W_x0, W_x1), (W_z0, W_z1), (l0, l1) = unstack(W_x), unstack(W_z), unstack(l)
     pos = jnp.stack([X, z_c, X + half_arm * cb, z_c + half_arm * sb,
-                     W_x[0], W_z[0], W_x[1], W_z[1], l[0], l[1]])
+                     W_x0, W_z0, W_x1, W_z1, l0, l1])
     curv = jnp.concatenate([c, h1, jnp.broadcast_to(h2, (2,)), D,
                             jnp.stack([ca, sa, cb, sb, half_arm + zero])])
     return _finish(params, ref, terrain, q, qbd, pos, jac, curv)
@@ -290,13 +311,14 @@ def with_rates(params: Params, ref: StaticRef, kin: Kinematics, q, qbd) -> Kinem
     forces, normal loads, tread speeds) for new chassis rates qbd at the same configuration;
     exact, and cheap: the configuration (and its terrain lookups) is reused."""
     vel = _velocities(kin.jac, qbd)
-    l, ld = kin.pos[8:10], vel[8:10]
-    tread = jnp.stack([vel[4], vel[6]])  # the wheel centres' x velocities
+    v = unstack(vel)
+    l, ld = jnp.split(kin.pos, [8])[1], jnp.stack(v[8:10])
+    tread = jnp.stack([v[4], v[6]])  # the wheel centres' x velocities
     K = jnp.stack([params.K_F, params.K_R])
     C = jnp.stack([params.C_F, params.C_R])
     d = jnp.stack([params.l_nF, params.l_nR]) - l
     f_strut = K * d - C * ld
-    a = ref.theta0 + q[2]
+    a = ref.theta0 + unstack(q)[2]
     F_z = _smooth_positive(f_strut * jnp.cos(a) + params.m_w * params.g)
     return dataclasses.replace(kin, vel=vel, kappa=_kappa(kin, qbd, ld, tread),
                                strut_force=f_strut, compression=d, normal_load=F_z,
@@ -331,8 +353,9 @@ def mass_matrix(params: Params, kin: Kinematics):
     psi entry. The dense sum multiplied every structural zero (XLA keeps x * 0 for floats)
     and was 10% of an open-loop step; `tests/test_physics.py` checks the two agree."""
     m0, ma, mw = params.m0, params.m_arm, params.m_w
-    s, c = kin.jac[2, 2], kin.jac[3, 2]
-    w = [kin.jac[r] for r in range(4, 8)]  # the wheel centres' rows (their psi entries are 0)
+    J = entries(kin.jac)
+    s, c = J[2][2], J[3][2]
+    w = J[4:8]  # the wheel centres' rows (their psi entries are 0)
     W = {(i, j): sum(row[i] * row[j] for row in w) for i in range(3) for j in range(i, 3)}
     arm_inertia = params.J_arm + ma * (s * s + c * c)
     M00 = m0 + ma + mw * W[0, 0]
@@ -353,11 +376,12 @@ def bias_forces(params: Params, kin: Kinematics):
     """(4,) Coriolis/centripetal terms plus gravity: sum_k m_k J_k^T (kappa_k + g e_z), with
     the Jacobians' structure used as in `mass_matrix`."""
     m0, ma, mw, g = params.m0, params.m_arm, params.m_w, params.g
-    s, c = kin.jac[2, 2], kin.jac[3, 2]
-    k = kin.kappa
+    J = entries(kin.jac)
+    s, c = J[2][2], J[3][2]
+    k = unstack(kin.kappa)
     acc_arm_x, acc_arm_z = k[2], k[3] + g
     acc = [k[4], k[5] + g, k[6], k[7] + g]  # wheel centres: x, z of front, then rear
-    w = [sum(acc[r] * kin.jac[4 + r, i] for r in range(4)) for i in range(3)]
+    w = [sum(acc[r] * J[4 + r][i] for r in range(4)) for i in range(3)]
     arm_pitch = ma * (s * acc_arm_x + c * acc_arm_z)
     return jnp.stack([m0 * k[0] + ma * acc_arm_x + mw * w[0],
                       m0 * (k[1] + g) + ma * acc_arm_z + mw * w[1],
@@ -367,12 +391,13 @@ def bias_forces(params: Params, kin: Kinematics):
 
 def strut_forces(kin: Kinematics):
     """(4,) generalised force of the two struts (spring and damper) on q_b."""
-    return vecmat(kin.strut_force, kin.jac[8:10])
+    return vecmat(kin.strut_force, jnp.split(kin.jac, [8])[1])
 
 
 def traction_forces(kin: Kinematics, traction):
     """(4,) generalised force of the tyre tractions on q_b through the wheel centres."""
-    return vecmat(traction, kin.jac[jnp.array([4, 6])])
+    rows = unstack(kin.jac)
+    return vecmat(traction, jnp.stack([rows[4], rows[6]]))
 
 
 def motor_forces(torques, tau_arm):
@@ -390,16 +415,18 @@ def cholesky4(M):
     """Unrolled Cholesky factor (nested lists of scalars) of a symmetric positive definite
     4x4 matrix: far cheaper than a batched LAPACK call for such tiny matrices."""
     n = 4
+    M = entries(M)
     Lm = [[None] * n for _ in range(n)]
     for i in range(n):
         for j in range(i + 1):
-            s = M[i, j] - sum(Lm[i][k] * Lm[j][k] for k in range(j))
+            s = M[i][j] - sum(Lm[i][k] * Lm[j][k] for k in range(j))
             Lm[i][j] = jnp.sqrt(s) if i == j else s / Lm[j][j]
     return Lm
 
 
 def cho_solve4(Lm, b):
     n = 4
+    b = unstack(b)
     y = []
     for i in range(n):
         y.append((b[i] - sum(Lm[i][k] * y[k] for k in range(i))) / Lm[i][i])
