@@ -158,3 +158,39 @@ def test_reverse_mode_does_not_rerun_the_solver_loops():
     backward = jax.make_jaxpr(jax.grad(loss))(_theta(1.0), u, SINE).jaxpr
     assert _loops(forward) > 0
     assert _loops(backward) == _loops(forward), (_loops(backward), _loops(forward))
+
+
+def _pads_in_loops(jaxpr, inside: bool = False) -> int:
+    """Number of pad equations inside loops (scan, while) of a jaxpr, nested ones counted."""
+    count = 0
+    for eqn in jaxpr.eqns:
+        count += inside and eqn.primitive.name == "pad"
+        loop = eqn.primitive.name in ("scan", "while")
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            count += _pads_in_loops(sub, inside or loop)
+    return count
+
+
+def test_reverse_mode_through_the_step_adds_no_pads(monkeypatch):
+    """The step takes the entries of its small arrays with jnp.split (`model.unstack`,
+    `model.entries`), whose transpose is one concatenate. Indexing x[i] transposes to a pad
+    of the cotangent to x's full shape, one per entry, summed: 367 pads in this open-loop
+    gradient's loop and 672 in the closed loop's before, and 1.2-1.25x slower gradients.
+    `controller.solve_small` keeps its slices and gathers (its pivoting written pad-free
+    was no faster), so the closed loop is checked with LAPACK's solve in its place."""
+    state0 = rover_jax.initial_state(P, 1.0)
+
+    def final_loss(theta):  # the rollout alone: the statics' own derivatives are not at stake
+        p = P.replace(K_F=theta[0], C_F=theta[1], C_x=theta[2], mu=theta[3])
+        final, _, _ = rover_jax.rollout(p, SINE, state0, rover_jax.uniform_inputs(MODERATE[:4], DT),
+                                        record=None, ref=REF)
+        return jnp.sum(final.q**2) + jnp.sum(final.qd**2)
+
+    open_loop = jax.make_jaxpr(jax.grad(final_loss))(_theta(1.0)[:4]).jaxpr
+    monkeypatch.setattr(rover_jax.controller, "solve_small", jnp.linalg.solve)
+    fn, args = rover_jax.controller.closed_loop_bench_rollout(batch=2, steps=3,
+                                                              dtype=jnp.float64, grad=True)
+    closed_loop = jax.make_jaxpr(fn)(*args).jaxpr
+    assert _loops(open_loop) > 0 and _loops(closed_loop) > 0
+    assert _pads_in_loops(open_loop) == 0
+    assert _pads_in_loops(closed_loop) == 0
