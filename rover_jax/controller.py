@@ -171,9 +171,32 @@ def init_stats(state0: State) -> ControllerStats:
 
 
 def solve_small(A, b):
-    """A^-1 b for a small (n, n) A, b (n,) or (n, k): Gauss-Jordan with partial pivoting,
-    unrolled. Batched LAPACK calls for 3x3 and 4x4 systems cost more than the arithmetic, on
-    CPU and GPU alike, and they dominate a vmapped control step."""
+    """A^-1 b for a small (n, n) A, b (n,) or (n, k), through `inverse_small`."""
+    return mm(inverse_small(A), b)
+
+
+@jax.custom_jvp
+def inverse_small(A):
+    """A^-1 of a small (n, n) A: Gauss-Jordan with partial pivoting, unrolled. Batched LAPACK
+    calls for 3x3 and 4x4 systems cost more than the arithmetic, on CPU and GPU alike, and
+    they dominate a vmapped control step.
+
+    Its derivative is -A^-1 A' A^-1 (products only), not that of the elimination: reverse
+    mode through the pivoting's row gathers (scatters) and divisions was 15% of a closed-loop
+    gradient; the same derivative through `lax.custom_linear_solve` (one more elimination
+    for the tangent and one for the cotangent) was no faster."""
+    return _eliminate(A, jnp.eye(A.shape[0], dtype=A.dtype))
+
+
+@inverse_small.defjvp
+def _inverse_small_jvp(primals, tangents):
+    (A,), (dA,) = primals, tangents
+    X = inverse_small(A)
+    return X, -mm(mm(X, dA), X)
+
+
+def _eliminate(A, b):
+    """Gauss-Jordan elimination of [A | b] with partial pivoting (see `inverse_small`)."""
     n = A.shape[0]
     vec = b.ndim == 1
     M = jnp.concatenate([A, b[:, None] if vec else b], axis=1)
@@ -225,11 +248,11 @@ def generalised_inverse(J, H, inverse: str = "consistent"):
     "consistent": [P | p] = [J; H_Z]^-1, so q_b'' also satisfies the passive Z row.
     """
     if inverse == "paper":
-        P = mm(J.T, solve_small(mm(J, J.T), jnp.eye(3, dtype=J.dtype)))
+        P = mm(J.T, inverse_small(mm(J, J.T)))
         return P, jnp.zeros((4,), J.dtype)
     if inverse == "consistent":
         H_Z = model.unstack(H)[1]
-        A_inv = solve_small(jnp.concatenate([J, H_Z[None]], axis=0), jnp.eye(4, dtype=J.dtype))
+        A_inv = inverse_small(jnp.concatenate([J, H_Z[None]], axis=0))
         P, p = jnp.split(A_inv, [3], axis=1)
         return P, p[:, 0]
     raise ValueError(f"unknown inverse '{inverse}' (known: consistent, paper)")

@@ -171,13 +171,12 @@ def _pads_in_loops(jaxpr, inside: bool = False) -> int:
     return count
 
 
-def test_reverse_mode_through_the_step_adds_no_pads(monkeypatch):
+def test_reverse_mode_through_the_step_adds_no_pads():
     """The step takes the entries of its small arrays with jnp.split (`model.unstack`,
     `model.entries`), whose transpose is one concatenate. Indexing x[i] transposes to a pad
     of the cotangent to x's full shape, one per entry, summed: 367 pads in this open-loop
     gradient's loop and 672 in the closed loop's before, and 1.2-1.25x slower gradients.
-    `controller.solve_small` keeps its slices and gathers (its pivoting written pad-free
-    was no faster), so the closed loop is checked with LAPACK's solve in its place."""
+    The controller's small eliminations are not differentiated at all (`inverse_small`)."""
     state0 = rover_jax.initial_state(P, 1.0)
 
     def final_loss(theta):  # the rollout alone: the statics' own derivatives are not at stake
@@ -187,7 +186,6 @@ def test_reverse_mode_through_the_step_adds_no_pads(monkeypatch):
         return jnp.sum(final.q**2) + jnp.sum(final.qd**2)
 
     open_loop = jax.make_jaxpr(jax.grad(final_loss))(_theta(1.0)[:4]).jaxpr
-    monkeypatch.setattr(rover_jax.controller, "solve_small", jnp.linalg.solve)
     fn, args = rover_jax.controller.closed_loop_bench_rollout(batch=2, steps=3,
                                                               dtype=jnp.float64, grad=True)
     closed_loop = jax.make_jaxpr(fn)(*args).jaxpr
