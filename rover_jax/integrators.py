@@ -154,7 +154,7 @@ def _implicit_stage(params, ref, terrain, law, command, q, qbd_explicit, base, h
         spin_acc = (omega - base) / h
         F = model.tyre_traction(params, kin, omega, classic)
         react = model.cho_solve4(Lc, _spin_dependent_forces(params, kin, F, spin_acc))
-        kin = model.with_rates(params, ref, kin, q, qbd_explicit + h * react)
+        kin = model.with_rates(params, kin, qbd_explicit + h * react)
         return omega, spin_acc, react, kin
 
     # The first sweep gets the full Newton budget; later ones start next to the solution

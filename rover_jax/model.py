@@ -216,13 +216,13 @@ def kinematics_autodiff(params: Params, ref: StaticRef, terrain: Terrain, q, qd)
     return dataclasses.replace(kin, pos=pos, jac=jac, kappa=kappa, vel=jac @ qbd)
 
 
-def _finish(params, ref, terrain, q, qbd, pos, jac, curv) -> Kinematics:
+def _finish(params, terrain, qbd, pos, jac, curv) -> Kinematics:
     p = unstack(pos)
     wheel_x = jnp.stack([p[4], p[6]])
     mu = params.mu * friction_scale(terrain, wheel_x)
     zero2 = jnp.zeros((2,), pos.dtype)
     kin = Kinematics(pos, pos, jac, pos, zero2, zero2, zero2, zero2, mu, curv)
-    return with_rates(params, ref, kin, q, qbd)
+    return with_rates(params, kin, qbd)
 
 
 def _velocities(jac, qbd):
@@ -234,15 +234,13 @@ def _velocities(jac, qbd):
     return jnp.stack([v_X, v_Z, v_X + J[2][2] * arm, v_Z + J[3][2] * arm] + rows)
 
 
-def _kappa(kin: Kinematics, qbd, ld, Wd_x):
+def _kappa(curv, l, qbd, ld, Wd_x):
     """Velocity-product accelerations (the acceleration of every point with q'' = 0) for
-    rates qbd (strut length rates ld, wheel centres' x velocities Wd_x) at the configuration
-    of `kin`; derivation in `kinematics`."""
-    c, h1, h2, D, rest = jnp.split(kin.curv, [2, 4, 6, 8])
-    ca, sa, cb, sb, half_arm = unstack(rest)
+    rates qbd (strut length rates ld, wheel centres' x velocities Wd_x) at a configuration
+    with strut lengths l and the terms `curv` of `with_rates`; derivation in `kinematics`."""
+    (c, h1, h2, D), (ca, sa, cb, sb, half_arm) = curv
     _, _, thd, psid = unstack(qbd)
     bd = thd + psid
-    l = jnp.split(kin.pos, [8])[1]
     k_Ax, k_Az = -c * ca * thd**2, -c * sa * thd**2
     k_l = ((k_Az - h1 * k_Ax + 2 * ld * thd * (sa - h1 * ca) - h2 * Wd_x**2) / D
            + l * thd**2)
@@ -303,13 +301,17 @@ def kinematics(params: Params, ref: StaticRef, terrain: Terrain, q, qd) -> Kinem
                      W_x0, W_z0, W_x1, W_z1, l0, l1])
     curv = jnp.concatenate([c, h1, jnp.broadcast_to(h2, (2,)), D,
                             jnp.stack([ca, sa, cb, sb, half_arm + zero])])
-    return _finish(params, ref, terrain, q, qbd, pos, jac, curv)
+    return _finish(params, terrain, qbd, pos, jac, curv)
 
 
-def with_rates(params: Params, ref: StaticRef, kin: Kinematics, q, qbd) -> Kinematics:
+def with_rates(params: Params, kin: Kinematics, qbd) -> Kinematics:
     """The rate-dependent parts of `kin` (velocities, velocity-product accelerations, strut
     forces, normal loads, tread speeds) for new chassis rates qbd at the same configuration;
-    exact, and cheap: the configuration (and its terrain lookups) is reused."""
+    exact, and cheap: the configuration (its terrain lookups, and the cosines and sines in
+    kin.curv) is reused."""
+    c, h1, h2, D, rest = jnp.split(kin.curv, [2, 4, 6, 8])
+    curv = (c, h1, h2, D), unstack(rest)
+    ca = curv[1][0]  # cos(theta0 + theta)
     vel = _velocities(kin.jac, qbd)
     v = unstack(vel)
     l, ld = jnp.split(kin.pos, [8])[1], jnp.stack(v[8:10])
@@ -318,9 +320,8 @@ def with_rates(params: Params, ref: StaticRef, kin: Kinematics, q, qbd) -> Kinem
     C = jnp.stack([params.C_F, params.C_R])
     d = jnp.stack([params.l_nF, params.l_nR]) - l
     f_strut = K * d - C * ld
-    a = ref.theta0 + unstack(q)[2]
-    F_z = _smooth_positive(f_strut * jnp.cos(a) + params.m_w * params.g)
-    return dataclasses.replace(kin, vel=vel, kappa=_kappa(kin, qbd, ld, tread),
+    F_z = _smooth_positive(f_strut * ca + params.m_w * params.g)
+    return dataclasses.replace(kin, vel=vel, kappa=_kappa(curv, l, qbd, ld, tread),
                                strut_force=f_strut, compression=d, normal_load=F_z,
                                tread_speed=tread)
 

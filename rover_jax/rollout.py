@@ -61,9 +61,10 @@ class Rover:
 
 # Reverse mode re-runs an interval from its starting state but keeps the iterates its loops
 # converged to (the spin rates' Newton solves, the contact abscissae: 14 numbers an interval
-# on the planar rover, 16 with the controller's kinematics), so the recomputation skips the loops. Measured (2-core AMD, float32,
-# batch 64, 100 steps, alternating with the code before): the closed-loop gradient 1.03-1.06x
-# faster, the open-loop one 1.06x; a 20 s gradient of 64 rovers needs 0.13 GB, not 0.06.
+# on the planar rover, 16 with the controller's kinematics), so the recomputation skips the
+# loops. Measured (2-core AMD, float32, batch 64, 100 steps, alternating with the code
+# before): the closed-loop gradient 1.03-1.06x faster, the open-loop one 1.06x; a 20 s
+# gradient of 64 rovers needs 0.13 GB, not 0.06.
 _SAVE_SOLVED = jax.checkpoint_policies.save_only_these_names(SOLVED)
 
 
