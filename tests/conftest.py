@@ -2,7 +2,27 @@ import json
 import os
 import sys
 
-import jax
+
+def _pin_xdist_worker() -> None:
+    """Under pytest-xdist with no more workers than cores, keep each worker (and the
+    subprocesses it starts: CLI runs, notebook kernels) on a core of its own. Unpinned, every
+    worker's XLA spreads its compilation and execution threads over all cores and the workers
+    trade places: on the 2-core machine one test ran 1.9x slower beside another than alone,
+    where pinned to one core it runs 1.2x slower."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0") or 0)
+    try:
+        cores = sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        return
+    if not worker.startswith("gw") or not 1 < count <= len(cores):
+        return
+    os.sched_setaffinity(0, {cores[int(worker[2:]) % len(cores)]})
+
+
+_pin_xdist_worker()
+
+import jax  # noqa: E402
 
 # XLA's CPU FAST_COMPILE preset and its faster-compiling loop emitters, as the command line
 # sets them for identify (rover_jax.devices): the suite is compile-bound. Set before any
