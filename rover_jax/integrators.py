@@ -145,15 +145,17 @@ def _implicit_stage(params, ref, terrain, law, command, q, qbd_explicit, base, h
     Returns (omega, omega', qbd, kin, Cholesky factor of M, reaction acceleration).
     """
     qbd = qbd_explicit + h * react_guess
-    kin = model.kinematics(params, ref, terrain, q, jnp.concatenate([qbd, guess]))
-    Lc = model.cholesky4(model.mass_matrix(params, kin))
+    # The chassis block only: a full state assembled from qbd and the guess would be split
+    # again inside, a concatenate and a split more for reverse mode to transpose.
+    kin = model.chassis_kinematics(params, ref, terrain, jnp.split(q, [4])[0], qbd)
+    Lc = model.factor4(model.mass_matrix(params, kin))
 
     def sweep(carry, iterations):
         omega, _, _, kin = carry
         omega = solve_spin(params, kin, law, command, base, h, omega, classic, iterations)
         spin_acc = (omega - base) / h
         F = model.tyre_traction(params, kin, omega, classic)
-        react = model.cho_solve4(Lc, _spin_dependent_forces(params, kin, F, spin_acc))
+        react = model.spd_solve4(Lc, _spin_dependent_forces(params, kin, F, spin_acc))
         kin = model.with_rates(params, kin, qbd_explicit + h * react)
         return omega, spin_acc, react, kin
 
@@ -179,7 +181,7 @@ def _slow_acceleration(params, kin, Lc, tau_arm):
     """Chassis acceleration from the forces that do not depend on the spin rates: struts,
     gravity, Coriolis terms and the arm motor."""
     Q = model.strut_forces(kin) + model.motor_forces(jnp.zeros((2,), kin.pos.dtype), tau_arm)
-    return model.cho_solve4(Lc, Q - model.bias_forces(params, kin))
+    return model.spd_solve4(Lc, Q - model.bias_forces(params, kin))
 
 
 def imex_step(params, ref, terrain, law, command, state: State, dt, classic: bool = False) -> State:
@@ -201,13 +203,13 @@ def imex_step(params, ref, terrain, law, command, state: State, dt, classic: boo
 
     # Stage 1: explicit evaluation at the old state.
     kin1 = model.kinematics(params, ref, terrain, q, qd)
-    Lc1 = model.cholesky4(model.mass_matrix(params, kin1))
+    Lc1 = model.factor4(model.mass_matrix(params, kin1))
     a1 = _slow_acceleration(params, kin1, Lc1, tau_arm)
     # First guess of stage 2's reaction acceleration: that of the tractions at the old state
     # (with no spin acceleration). Its error is what changes over h, not the whole reaction,
     # so two sweeps converge the coupling (see `_implicit_stage`).
     F1 = model.tyre_traction(params, kin1, w_n, classic)
-    r1 = model.cho_solve4(Lc1, _spin_dependent_forces(params, kin1, F1, jnp.zeros_like(w_n)))
+    r1 = model.spd_solve4(Lc1, _spin_dependent_forces(params, kin1, F1, jnp.zeros_like(w_n)))
     dq1 = qd
 
     # Stages 2 and 3 have one structure; a two-iteration scan traces it once (half the

@@ -253,7 +253,15 @@ def _kappa(curv, l, qbd, ld, Wd_x):
 
 
 def kinematics(params: Params, ref: StaticRef, terrain: Terrain, q, qd) -> Kinematics:
-    """Positions, Jacobians and velocity-product accelerations of all points, hand-derived.
+    """Positions, Jacobians and velocity-product accelerations of all points at the state
+    (q, qd) (6,) each; see `chassis_kinematics`."""
+    (qb, _), (qbd, _) = jnp.split(q, [4]), jnp.split(qd, [4])
+    return chassis_kinematics(params, ref, terrain, qb, qbd)
+
+
+def chassis_kinematics(params: Params, ref: StaticRef, terrain: Terrain, qb, qbd) -> Kinematics:
+    """`kinematics` from the chassis and arm block alone, q_b = (X, Z, theta, psi) and its
+    rates (4,) each: the wheel angles and spin rates do not enter. Hand-derived.
 
     Wheel i: attach point A, wheel centre W = A - l e2 with the constraint
     Phi = W_z - h(W_x) - R = 0. Differentiating Phi once and twice (D = cos a + h' sin a):
@@ -262,7 +270,6 @@ def kinematics(params: Params, ref: StaticRef, terrain: Terrain, q, qd) -> Kinem
                   + l theta'^2
     where kappa is the part of the acceleration with q'' = 0.
     """
-    (qb, _), (qbd, _) = jnp.split(q, [4]), jnp.split(qd, [4])
     X, Z, theta, psi = unstack(qb)
     x_c, h0, h1c, h2 = local_terrain(params, ref, terrain, qb)
     a = ref.theta0 + theta
@@ -437,8 +444,36 @@ def cho_solve4(Lm, b):
     return jnp.stack(x)
 
 
+def factor4(M):
+    """(M, its Cholesky factor): what `spd_solve4` solves with, factored once for several
+    right-hand sides."""
+    return M, cholesky4(M)
+
+
+@jax.custom_jvp
+def _spd_solve4(M, Lm, b):
+    return cho_solve4(Lm, b)
+
+
+@_spd_solve4.defjvp
+def _spd_solve4_jvp(primals, tangents):
+    (M, Lm, b), (dM, _, db) = primals, tangents
+    x = cho_solve4(Lm, b)
+    return x, cho_solve4(Lm, db - matvec(dM, x))
+
+
+def spd_solve4(factor, b):
+    """M^-1 b for factor = `factor4(M)` (M symmetric positive definite 4x4).
+
+    Its derivative is M^-1 (b' - M' x), taken through M and not through the factorisation:
+    reverse mode then meets two substitutions and a rank-one product instead of the
+    transposed square roots and divisions of the factor and of both substitutions."""
+    M, Lm = factor
+    return _spd_solve4(M, Lm, b)
+
+
 def solve_spd4(M, b):
-    return cho_solve4(cholesky4(M), b)
+    return spd_solve4(factor4(M), b)
 
 
 def spin_reaction_force(params: Params, spin_acceleration):
