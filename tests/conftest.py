@@ -5,10 +5,12 @@ import sys
 
 def _pin_xdist_worker() -> None:
     """Under pytest-xdist with no more workers than cores, keep each worker (and the
-    subprocesses it starts: CLI runs, notebook kernels) on a core of its own. Unpinned, every
-    worker's XLA spreads its compilation and execution threads over all cores and the workers
-    trade places: on the 2-core machine one test ran 1.9x slower beside another than alone,
-    where pinned to one core it runs 1.2x slower."""
+    subprocesses it starts: CLI runs, notebook kernels) on cores of its own, the cores dealt
+    out evenly (one each on the 2-core machine; `--maxprocesses 4` caps the workers, so a
+    larger machine gives each several). Unpinned, every worker's XLA spreads its compilation
+    and execution threads over all cores and the workers trade places: on the 2-core machine
+    one test ran 1.9x slower beside another than alone, where pinned to one core it runs
+    1.2x slower."""
     worker = os.environ.get("PYTEST_XDIST_WORKER", "")
     count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0") or 0)
     try:
@@ -17,7 +19,7 @@ def _pin_xdist_worker() -> None:
         return
     if not worker.startswith("gw") or not 1 < count <= len(cores):
         return
-    os.sched_setaffinity(0, {cores[int(worker[2:]) % len(cores)]})
+    os.sched_setaffinity(0, set(cores[int(worker[2:]) % count::count]))
 
 
 _pin_xdist_worker()
