@@ -3,11 +3,12 @@
 Measured in one run, for float32 and float64:
 - compile_s: time to trace and compile the batched open-loop rollout (jit lower + compile);
 - open_loop: throughput of that rollout in rover-steps per second (batch size x steps / wall
-  time of a second, compiled call) at dt = 1 ms, vmapped over a batch of rovers whose
+  time of the fastest of THROUGHPUT_REPEATS calls after a first one) at dt = 1 ms, vmapped over a batch of rovers whose
   stiffness, damping and tyre parameters are perturbed by up to +-10%, on one terrain, with
   no records kept;
 - grad_over_forward: wall time of the reverse-mode gradient (jax.grad, all parameters) of a
-  loss on the final states of a batched rollout, over the time of the forward rollout;
+  loss on the final states of a batched rollout, over the time of the forward rollout (each
+  the fastest of GRAD_ROUNDS alternating calls);
 - closed_loop_grad_over_forward (per dtype): the same ratio for the batch-mean tracking loss
   of a closed-loop rollout, differentiated with respect to the gains;
 - peak memory of the open-loop gradient for 64 rovers over 20 s at dt = 1 ms, from XLA's compiled
@@ -48,6 +49,11 @@ DT = 1e-3
 MEMORY_BATCH, MEMORY_SECONDS = 64, 20.0
 TERRAIN = "sine:0.02,2.0"
 V0 = 0.5
+# Timings are the fastest of several calls: on the 2-core machine a call's wall time moves by
+# up to 2x with the host's load from one call to the next (a batch-64 closed-loop forward
+# pass took 12 to 26 ms in one sequence of 15 calls), so one or three calls are not enough.
+THROUGHPUT_REPEATS = 3
+GRAD_ROUNDS = 10
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -170,7 +176,7 @@ def measure_open_loop(dtype_name: str, batches, steps: int):
         compiled, c = _compile(fwd, pb, inputs)
         if compile_s is None:
             compile_s = c
-        elapsed = _time(compiled, pb, inputs, repeats=2 if B * steps < 2e6 else 1)
+        elapsed = _time(compiled, pb, inputs, repeats=THROUGHPUT_REPEATS)
         final = compiled(pb, inputs)
         if not bool(jnp.all(jnp.isfinite(final.q))):
             _log(f"warning: non-finite final state in {dtype_name} batch {B}")
@@ -186,11 +192,22 @@ def measure_grad(dtype_name: str, batch: int, steps: int) -> float:
     inputs = _inputs(dtype, steps)
     fwd_fn, pb = _split(_forward_fn(terrain), _params_batch(dtype, batch), batch)
     fwd, _ = _compile(fwd_fn, pb, inputs)
-    t_fwd = _time(fwd, pb, inputs, repeats=3)
     grad, c = _compile(jax.grad(_loss_fn(terrain, fwd_fn)), pb, inputs)
-    t_grad = _time(grad, pb, inputs, repeats=3)
+    t_fwd, t_grad = _alternate(fwd, grad, (pb, inputs))
     _log(f"{dtype_name} gradient: {t_grad / t_fwd:.2f} x forward (compile {c:.1f} s)")
     return t_grad / t_fwd
+
+
+def _alternate(fwd, grad, args, rounds: int = GRAD_ROUNDS):
+    """(fastest forward, fastest gradient) of `rounds` alternating timings of each: the
+    host's load moves both, by up to 2x from one call to the next on the 2-core machine."""
+    _block(fwd(*args))
+    _block(grad(*args))
+    t_fwd = t_grad = float("inf")
+    for _ in range(rounds):
+        t_fwd = min(t_fwd, _time(fwd, *args))
+        t_grad = min(t_grad, _time(grad, *args))
+    return t_fwd, t_grad
 
 
 def measure_memory(dtype_name: str = "float64") -> dict:
@@ -261,10 +278,10 @@ def measure_closed_loop(dtype_name: str, batches, steps: int):
     return rates
 
 
-def measure_closed_loop_grad(dtype_name: str, batch: int, steps: int, rounds: int = 3):
+def measure_closed_loop_grad(dtype_name: str, batch: int, steps: int):
     """Wall time of the reverse-mode gradient (d loss / d gains, `closed_loop_bench_rollout(
-    grad=True)`) of the batch-mean closed-loop tracking loss over the forward loss: the
-    minimum of `rounds` alternating timings of each (the machine's load moves both)."""
+    grad=True)`) of the batch-mean closed-loop tracking loss over the forward loss, each
+    the fastest of alternating timings (`_alternate`)."""
     controller = importlib.import_module("rover_jax.controller")
     fwd, args = controller.closed_loop_bench_rollout(batch=batch, steps=steps, dtype=dtype_name)
     grad, _ = controller.closed_loop_bench_rollout(batch=batch, steps=steps, dtype=dtype_name,
@@ -273,10 +290,7 @@ def measure_closed_loop_grad(dtype_name: str, batch: int, steps: int, rounds: in
     _block(fwd(*args))
     _block(grad(*args))
     c = time.perf_counter() - t0
-    t_fwd = t_grad = float("inf")
-    for _ in range(rounds):
-        t_fwd = min(t_fwd, _time(fwd, *args))
-        t_grad = min(t_grad, _time(grad, *args))
+    t_fwd, t_grad = _alternate(fwd, grad, args)
     _log(f"{dtype_name} closed-loop gradient: {t_grad / t_fwd:.2f} x forward "
          f"(compile {c:.1f} s)")
     return t_grad / t_fwd
