@@ -19,7 +19,8 @@ Measured in one run, for float32 and float64:
 Optional parts, measured only when their modules exist:
 - closed_loop: `rover_jax.controller.closed_loop_bench_rollout(batch=B, steps=H,
   dtype=DTYPE)` must return a callable that runs one batched closed-loop rollout of B rovers
-  over H steps (blocking until done); it is called once to compile, then timed;
+  over H steps (blocking until done); it is called once to compile, then timed as the open
+  loop;
 - identify_s: `identify.bench_identify()`; if it returns a number that is the time [s],
   otherwise the wall time of the call.
 """
@@ -271,9 +272,12 @@ def measure_closed_loop(dtype_name: str, batches, steps: int):
         run()
         _log(f"{dtype_name} closed loop batch {B:5d}: compile+first run "
              f"{time.perf_counter() - t0:.1f} s")
-        t0 = time.perf_counter()
-        run()
-        rates[str(B)] = B * steps / (time.perf_counter() - t0)
+        elapsed = float("inf")
+        for _ in range(THROUGHPUT_REPEATS):
+            t0 = time.perf_counter()
+            run()
+            elapsed = min(elapsed, time.perf_counter() - t0)
+        rates[str(B)] = B * steps / elapsed
         _log(f"{dtype_name} closed loop batch {B:5d}: {rates[str(B)]:12.4g} rover-steps/s")
     return rates
 
