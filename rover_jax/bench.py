@@ -3,9 +3,9 @@
 Measured in one run, for float32 and float64:
 - compile_s: time to trace and compile the batched open-loop rollout (jit lower + compile);
 - open_loop: throughput of that rollout in rover-steps per second (batch size x steps / wall
-  time of the fastest of THROUGHPUT_REPEATS calls after a first one) at dt = 1 ms, vmapped over a batch of rovers whose
-  stiffness, damping and tyre parameters are perturbed by up to +-10%, on one terrain, with
-  no records kept;
+  time of the fastest of THROUGHPUT_REPEATS calls after a first one) at dt = 1 ms, vmapped
+  over a batch of rovers whose stiffness, damping and tyre parameters are perturbed by up to
+  +-10%, on one terrain, with no records kept;
 - grad_over_forward: wall time of the reverse-mode gradient (jax.grad, all parameters) of a
   loss on the final states of a batched rollout, over the time of the forward rollout (each
   the fastest of GRAD_ROUNDS alternating calls);

@@ -142,20 +142,20 @@ def _implicit_stage(params, ref, terrain, law, command, q, qbd_explicit, base, h
     leave 8e-6 of relative error where 1 ms itself leaves 1.2e-5, while three sweeps from a
     zero stage-2 guess (the earlier scheme) left 2.2e-5 and two 2.5e-4; on the stiff
     force-loop case from rest, 8e-9 (three from zero: 1.1e-7).
-    Returns (omega, omega', qbd, kin, Cholesky factor of M, reaction acceleration).
+    Returns (omega, omega', qbd, kin, `model.factor4` of M, reaction acceleration).
     """
     qbd = qbd_explicit + h * react_guess
     # The chassis block only: a full state assembled from qbd and the guess would be split
     # again inside, a concatenate and a split more for reverse mode to transpose.
     kin = model.chassis_kinematics(params, ref, terrain, jnp.split(q, [4])[0], qbd)
-    Lc = model.factor4(model.mass_matrix(params, kin))
+    Mf = model.factor4(model.mass_matrix(params, kin))
 
     def sweep(carry, iterations):
         omega, _, _, kin = carry
         omega = solve_spin(params, kin, law, command, base, h, omega, classic, iterations)
         spin_acc = (omega - base) / h
         F = model.tyre_traction(params, kin, omega, classic)
-        react = model.spd_solve4(Lc, _spin_dependent_forces(params, kin, F, spin_acc))
+        react = model.spd_solve4(Mf, _spin_dependent_forces(params, kin, F, spin_acc))
         kin = model.with_rates(params, kin, qbd_explicit + h * react)
         return omega, spin_acc, react, kin
 
@@ -165,7 +165,7 @@ def _implicit_stage(params, ref, terrain, law, command, q, qbd_explicit, base, h
     for _ in range(_COUPLING_SWEEPS - 1):
         carry = sweep(carry, _SWEEP_ITERATIONS)
     omega, spin_acc, react, kin = carry
-    return omega, spin_acc, qbd_explicit + h * react, kin, Lc, react
+    return omega, spin_acc, qbd_explicit + h * react, kin, Mf, react
 
 
 def _spin_dependent_forces(params, kin, traction, spin_acc):
@@ -177,11 +177,11 @@ def _spin_dependent_forces(params, kin, traction, spin_acc):
             + model.spin_reaction_force(params, spin_acc))
 
 
-def _slow_acceleration(params, kin, Lc, tau_arm):
+def _slow_acceleration(params, kin, Mf, tau_arm):
     """Chassis acceleration from the forces that do not depend on the spin rates: struts,
     gravity, Coriolis terms and the arm motor."""
     Q = model.strut_forces(kin) + model.motor_forces(jnp.zeros((2,), kin.pos.dtype), tau_arm)
-    return model.spd_solve4(Lc, Q - model.bias_forces(params, kin))
+    return model.spd_solve4(Mf, Q - model.bias_forces(params, kin))
 
 
 def imex_step(params, ref, terrain, law, command, state: State, dt, classic: bool = False) -> State:
@@ -203,13 +203,13 @@ def imex_step(params, ref, terrain, law, command, state: State, dt, classic: boo
 
     # Stage 1: explicit evaluation at the old state.
     kin1 = model.kinematics(params, ref, terrain, q, qd)
-    Lc1 = model.factor4(model.mass_matrix(params, kin1))
-    a1 = _slow_acceleration(params, kin1, Lc1, tau_arm)
+    Mf1 = model.factor4(model.mass_matrix(params, kin1))
+    a1 = _slow_acceleration(params, kin1, Mf1, tau_arm)
     # First guess of stage 2's reaction acceleration: that of the tractions at the old state
     # (with no spin acceleration). Its error is what changes over h, not the whole reaction,
     # so two sweeps converge the coupling (see `_implicit_stage`).
     F1 = model.tyre_traction(params, kin1, w_n, classic)
-    r1 = model.spd_solve4(Lc1, _spin_dependent_forces(params, kin1, F1, jnp.zeros_like(w_n)))
+    r1 = model.spd_solve4(Mf1, _spin_dependent_forces(params, kin1, F1, jnp.zeros_like(w_n)))
     dq1 = qd
 
     # Stages 2 and 3 have one structure; a two-iteration scan traces it once (half the
@@ -224,10 +224,10 @@ def imex_step(params, ref, terrain, law, command, state: State, dt, classic: boo
         q_i = q + dt * (c[0] * dq1 + c[1] * dq_prev)
         qbd_explicit = qbd_n + dt * (c[0] * a1 + c[1] * a_prev + c[2] * r_prev)
         base = w_n + dt * c[2] * g_prev
-        w_i, g_i, qbd_i, kin_i, Lc_i, r_i = _implicit_stage(
+        w_i, g_i, qbd_i, kin_i, Mf_i, r_i = _implicit_stage(
             params, ref, terrain, law, command, q_i, qbd_explicit, base, h, w_prev, r_prev,
             classic)
-        a_i = _slow_acceleration(params, kin_i, Lc_i, tau_arm)
+        a_i = _slow_acceleration(params, kin_i, Mf_i, tau_arm)
         dq_i = jnp.concatenate([qbd_i, w_i])
         return (dq_i, a_i, r_i, g_i, w_i), (q_i, dq_i)
 

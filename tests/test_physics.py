@@ -356,3 +356,35 @@ def test_classic_dugoff_differs_from_paper_form():
     # Saturated range: they differ by more than 5 %.
     rel = np.abs(np.asarray(classic[2:] - paper[2:]) / np.asarray(paper[2:]))
     assert np.all(rel > 0.05), rel
+
+
+def test_spd_solve_and_its_derivative_equal_lapack():
+    """spd_solve4 carries its own derivative M^-1 (b' - M' x), taken through M and not
+    through the Cholesky factor: values, forward and reverse mode must be LAPACK's solve's."""
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(4, 4))
+    M = jnp.asarray(A @ A.T + 4.0 * np.eye(4))
+    b = jnp.asarray(rng.normal(size=4))
+    dM = jnp.asarray(rng.normal(size=(4, 4)))
+    dM = dM + dM.T
+    db = jnp.asarray(rng.normal(size=4))
+    ours = lambda M, b: model.solve_spd4(M, b)
+    x, dx = jax.jvp(ours, (M, b), (dM, db))
+    x_ref, dx_ref = jax.jvp(jnp.linalg.solve, (M, b), (dM, db))
+    np.testing.assert_allclose(x, x_ref, rtol=1e-12)
+    np.testing.assert_allclose(dx, dx_ref, rtol=1e-11)
+    g = jnp.asarray(rng.normal(size=4))
+    loss = lambda f: (lambda M, b: jnp.dot(g, f(M, b)))
+    gM, gb = jax.grad(loss(ours), (0, 1))(M, b)
+    gM_ref, gb_ref = jax.grad(loss(jnp.linalg.solve), (0, 1))(M, b)
+    np.testing.assert_allclose(gb, gb_ref, rtol=1e-11)
+    np.testing.assert_allclose(gM, gM_ref, rtol=1e-11, atol=1e-14)
+    # The factor is not differentiated: the linearised solve is one solve with the factor
+    # and a product with M' (8 divisions), far less than through the factorisation.
+    def arithmetic(f):
+        lin = jax.linearize(f, M, b)[1]
+        names = [e.primitive.name for e in jax.make_jaxpr(lin)(M, b).jaxpr.eqns]
+        return names.count("div"), names.count("mul")
+    through_factor = arithmetic(lambda M, b: model.cho_solve4(model.cholesky4(M), b))
+    divs, muls = arithmetic(ours)
+    assert divs == 8 and 2 * (divs + muls) < sum(through_factor), ((divs, muls), through_factor)
