@@ -213,14 +213,18 @@ def _eliminate(A, b):
     return x[:, 0] if vec else x
 
 
-def controller_model(params: Params, ref: StaticRef, terrain: Terrain, q, qd):
+def controller_model(params: Params, ref: StaticRef, terrain: Terrain, q, qd, start=None):
     """Kinematics and the controller model (H, C, G) of q_b at the measured state (eq 22, 51).
 
     H (4,4) the mass matrix (wheel masses included); C (4,) Coriolis/centripetal terms minus
-    the strut spring and damper forces; G (4,) gravity.
+    the strut spring and damper forces; G (4,) gravity. start: the integrator's evaluation at
+    this state (`integrators.StepStart`), whose kinematics and mass matrix are then reused.
     """
-    kin = model.kinematics(params, ref, terrain, q, qd)
-    H = model.mass_matrix(params, kin)
+    if start is None:
+        kin = model.kinematics(params, ref, terrain, q, qd)
+        H = model.mass_matrix(params, kin)
+    else:
+        kin, H = start.kin, start.Mf[0]
     G = model.bias_forces(params, dataclasses.replace(kin, kappa=jnp.zeros_like(kin.kappa)))
     C = model.bias_forces(params, kin) - G - model.strut_forces(kin)
     return kin, H, C, G
@@ -291,9 +295,10 @@ def impedance_force(gains: Gains, tm: TaskModel, x, xd, x_d, xd_d, xdd_d):
 
 
 def layer1(params: Params, ref: StaticRef, terrain: Terrain, gains: Gains, state: State,
-           x_d, xd_d, xdd_d, inverse: str = "consistent"):
-    """Q_act (3,) at the measured state, with the kinematics and task it used."""
-    kin, H, C, G = controller_model(params, ref, terrain, state.q, state.qd)
+           x_d, xd_d, xdd_d, inverse: str = "consistent", start=None):
+    """Q_act (3,) at the measured state, with the kinematics and task it used (start: see
+    `controller_model`)."""
+    kin, H, C, G = controller_model(params, ref, terrain, state.q, state.qd, start)
     x, J, Jd_qd = task(kin, state.q, state.qd)
     xd = mm(J, jnp.split(state.qd, [4])[0])
     tm = task_model(H, C, G, J, Jd_qd, inverse)
@@ -358,11 +363,11 @@ def _binds(T_raw, T_max):
 
 def make_policy(gains: Gains, trajectory: Trajectory, config: ControllerConfig, dt):
     """policy(params, ref, terrain, state, t, u, stats) -> (Command, stats) for `rollout`."""
-    def policy(params, ref, terrain, state, t, u, stats: ControllerStats):
+    def policy(params, ref, terrain, state, t, u, stats: ControllerStats, start=None):
         del u
         x_d, xd_d, xdd_d = evaluate(trajectory, t)
         Q_act, kin, x, _ = layer1(params, ref, terrain, gains, state, x_d, xd_d, xdd_d,
-                                  config.inverse)
+                                  config.inverse, start)
         B = traction_matrix(params, kin)
         cond_B = condition_number(B)
         F_X, tau_theta, tau_arm = model.unstack(Q_act)
@@ -398,17 +403,24 @@ def make_policy(gains: Gains, trajectory: Trajectory, config: ControllerConfig, 
                       x=x, x_d=x_d)
         return cmd, stats
 
+    # The rollout hands it the integrator's evaluation at the period's start (the same
+    # kinematics and mass matrix the step's first stage uses) instead of it computing its own.
+    policy.uses_start = True
     return policy
 
 
-def _record(params, ref, terrain, law, command: Command, state: State):
-    kin = model.kinematics(params, ref, terrain, state.q, state.qd)
+def _record(params, ref, terrain, law, command: Command, state: State, start=None):
+    kin = (model.kinematics(params, ref, terrain, state.q, state.qd) if start is None
+           else start.kin)
     F = model.tyre_traction(params, kin, state.qd[4:])
     x, _, _ = task(kin, state.q, state.qd)
     return {"x": x, "force_des": command.force, "traction": F,
             "torque": law.wheel_torques(command, F), "tau_arm": command.tau_arm,
             "cond_B": command.cond_B, "normal_load": kin.normal_load,
             "t_command": command.t, "q": state.q, "qd": state.qd}
+
+
+_record.uses_start = True
 
 
 class ClosedLoopResult(NamedTuple):

@@ -12,8 +12,9 @@ The scheme is ARS(2,2,2) of Ascher, Ruuth & Spiteri (1997): second order, the im
 L-stable and stiffly accurate, so the fast mode is damped in one step instead of chattering.
 Positions, chassis and arm rates are explicit; the two wheel spin rates are implicit, each
 solved by a safeguarded scalar Newton iteration whose bracket comes from |F_x| <= mu F_z.
-Per step: three kinematics evaluations, three 4x4 Cholesky factorisations, four scalar
-solves per wheel (two coupling sweeps in each implicit stage).
+Per step: two kinematics evaluations and two 4x4 Cholesky factorisations (the first stage's
+are the previous step's last: first same as last, `imex_step_from`), four scalar solves per
+wheel (two coupling sweeps in each implicit stage).
 
 Gradients of the implicit solve use the implicit function theorem rather than the Newton
 loop: the loop runs on stop-gradient inputs and one differentiable Newton step from its
@@ -22,6 +23,7 @@ converged value carries the exact first derivative, so reverse mode stores nothi
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Callable
 
 import jax
@@ -184,8 +186,33 @@ def _slow_acceleration(params, kin, Mf, tau_arm):
     return model.spd_solve4(Mf, Q - model.bias_forces(params, kin))
 
 
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class StepStart:
+    """What a step evaluates at the state it starts from and does not depend on the command or
+    the spin rates: the kinematics and the factored mass matrix (`model.factor4`). A step
+    returns the next one, computed at the new state by its last stage (`imex_step_from`)."""
+
+    kin: model.Kinematics
+    Mf: tuple
+
+
+def imex_start(params, ref, terrain, state: State) -> StepStart:
+    """The `StepStart` of a state, evaluated from scratch."""
+    kin = model.kinematics(params, ref, terrain, state.q, state.qd)
+    return StepStart(kin, model.factor4(model.mass_matrix(params, kin)))
+
+
 def imex_step(params, ref, terrain, law, command, state: State, dt, classic: bool = False) -> State:
-    """One ARS(2,2,2) step of length dt with the command held.
+    """One ARS(2,2,2) step of length dt with the command held (see `imex_step_from`)."""
+    start = imex_start(params, ref, terrain, state)
+    return imex_step_from(params, ref, terrain, law, command, state, start, dt, classic)[0]
+
+
+def imex_step_from(params, ref, terrain, law, command, state: State, start: StepStart, dt,
+                   classic: bool = False):
+    """One ARS(2,2,2) step of length dt with the command held, from the state's `StepStart`.
+    Returns (new state, its StepStart).
 
     Partition: explicit = positions, and the chassis acceleration from struts, gravity,
     Coriolis terms and the arm motor; implicit = the wheel spin rates and everything that
@@ -195,6 +222,11 @@ def imex_step(params, ref, terrain, law, command, state: State, dt, classic: boo
     otherwise kick the chassis for a whole step, whereas its true impulse is only J_w times
     the jump in spin rate; and with the tractions implicit a step that starts off the
     slip equilibrium (after a command change) sees the new tractions, not the old ones.
+
+    First same as last: the scheme is stiffly accurate, so its last stage is the new state,
+    and that stage's kinematics (after its last coupling sweep, at the final chassis rates)
+    and factored mass matrix are the next step's first-stage ones. A rollout that carries
+    them (`rover_jax.rollout`) evaluates two kinematics a step instead of three.
     """
     q, qd = state.q, state.qd
     qbd_n, w_n = jnp.split(qd, [4])
@@ -202,8 +234,7 @@ def imex_step(params, ref, terrain, law, command, state: State, dt, classic: boo
     tau_arm = law.arm_torque(command)
 
     # Stage 1: explicit evaluation at the old state.
-    kin1 = model.kinematics(params, ref, terrain, q, qd)
-    Mf1 = model.factor4(model.mass_matrix(params, kin1))
+    kin1, Mf1 = start.kin, start.Mf
     a1 = _slow_acceleration(params, kin1, Mf1, tau_arm)
     # First guess of stage 2's reaction acceleration: that of the tractions at the old state
     # (with no spin acceleration). Its error is what changes over h, not the whole reaction,
@@ -215,12 +246,13 @@ def imex_step(params, ref, terrain, law, command, state: State, dt, classic: boo
     # Stages 2 and 3 have one structure; a two-iteration scan traces it once (half the
     # compiled code). Row i of the coefficients combines stage 1 and the previous implicit
     # stage: q_i = q_n + dt (c1 dq1 + c2 dq_prev), qbd_i^E = qbd_n + dt (c1 a1 + c2 a_prev +
-    # c3 r_prev), base_i = w_n + dt c3 g_prev.
+    # c3 r_prev), base_i = w_n + dt c3 g_prev. The stage's kinematics and factor ride in the
+    # carry, so the last stage's come out as the next step's start.
     dtype = q.dtype
     coeffs = jnp.array([[_GAMMA, 0.0, 0.0], [_DELTA, 1.0 - _DELTA, 1.0 - _GAMMA]], dtype=dtype)
 
     def stage(carry, c):
-        dq_prev, a_prev, r_prev, g_prev, w_prev = carry
+        dq_prev, a_prev, r_prev, g_prev, w_prev, _ = carry
         q_i = q + dt * (c[0] * dq1 + c[1] * dq_prev)
         qbd_explicit = qbd_n + dt * (c[0] * a1 + c[1] * a_prev + c[2] * r_prev)
         base = w_n + dt * c[2] * g_prev
@@ -229,14 +261,14 @@ def imex_step(params, ref, terrain, law, command, state: State, dt, classic: boo
             classic)
         a_i = _slow_acceleration(params, kin_i, Mf_i, tau_arm)
         dq_i = jnp.concatenate([qbd_i, w_i])
-        return (dq_i, a_i, r_i, g_i, w_i), (q_i, dq_i)
+        return (dq_i, a_i, r_i, g_i, w_i, StepStart(kin_i, Mf_i)), q_i
 
     zero4 = jnp.zeros_like(qbd_n)
     # r_prev enters stage 2 only as its sweeps' first guess: its coefficient c3 there is 0.
-    init = (jnp.zeros_like(qd), zero4, r1, jnp.zeros_like(w_n), w_n)
-    _, (qs, dqs) = jax.lax.scan(stage, init, coeffs, unroll=_UNROLL_STAGES)
+    init = (jnp.zeros_like(qd), zero4, r1, jnp.zeros_like(w_n), w_n, start)
+    (dq3, _, _, _, _, start3), qs = jax.lax.scan(stage, init, coeffs, unroll=_UNROLL_STAGES)
     # Stage 3 is the new state (both tableaus are stiffly accurate).
-    return State(model.unstack(qs)[1], model.unstack(dqs)[1])
+    return State(model.unstack(qs)[1], dq3), start3
 
 
 def rates(params, ref, terrain, law, command, state: State, classic: bool = False):
@@ -262,4 +294,8 @@ def rk4_step(params, ref, terrain, law, command, state: State, dt, classic: bool
 
 
 SCHEMES: dict[str, Callable] = {"imex": imex_step, "rk4": rk4_step}
+# Schemes that can carry their first stage over from the previous step's last one:
+# (start(params, ref, terrain, state), step_from(params, ref, terrain, law, command, state,
+# start, dt, classic) -> (state, start)).
+FIRST_SAME_AS_LAST: dict[str, tuple] = {"imex": (imex_start, imex_step_from)}
 ORDER = {"imex": 2, "rk4": 4}

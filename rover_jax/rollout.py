@@ -31,7 +31,7 @@ import jax.numpy as jnp
 from . import model
 from ._newton import SOLVED
 from .actuators import OpenLoop
-from .integrators import SCHEMES
+from .integrators import FIRST_SAME_AS_LAST, SCHEMES
 from .logs import PLANAR_INPUTS, PLANAR_OUTPUTS
 from .model import State, StaticRef
 from .params import Params
@@ -47,7 +47,11 @@ class Rover:
     reference(params) -> ref (a pytree computed once per rollout); measurements(params, ref,
     terrain, law, command, state, classic=False) -> dict of log channels; initial_state(params,
     v0=0.0, dtype=None) -> state; default_law() -> the law used when none is given;
-    inputs / outputs: the log's input and measured column names."""
+    inputs / outputs: the log's input and measured column names.
+    first_same_as_last(scheme) -> (start, step_from) or None: a scheme whose steps hand their
+    last stage's evaluation to the next step (`integrators.FIRST_SAME_AS_LAST`); the rollout
+    then carries it, and hands it to a policy or record function that takes it (`uses_start`).
+    """
 
     name: str
     step: Callable
@@ -57,6 +61,7 @@ class Rover:
     default_law: Callable
     inputs: tuple = ()
     outputs: tuple = ()
+    first_same_as_last: Callable = lambda scheme: None
 
 
 # Reverse mode re-runs an interval from its starting state but keeps the iterates its loops
@@ -98,9 +103,12 @@ def initial_state(params: Params, v0=0.0, dtype=None) -> State:
 
 
 def measurements(params: Params, ref: StaticRef, terrain: Terrain, law, command, state: State,
-                 classic: bool = False) -> dict:
-    """The measured log channels of INTERFACES.md for a state under a held command."""
-    kin = model.kinematics(params, ref, terrain, state.q, state.qd)
+                 classic: bool = False, start=None) -> dict:
+    """The measured log channels of INTERFACES.md for a state under a held command (start: the
+    integrator's evaluation at that state, `integrators.StepStart`, whose kinematics are then
+    reused)."""
+    kin = (model.kinematics(params, ref, terrain, state.q, state.qd) if start is None
+           else start.kin)
     F = model.tyre_traction(params, kin, state.qd[4:], classic)
     q, qd = state.q, state.qd
     torques = law.wheel_torques(command, F)
@@ -113,6 +121,9 @@ def measurements(params: Params, ref: StaticRef, terrain: Terrain, law, command,
         "torque_f": torques[0], "torque_r": torques[1],
         "torque_arm": law.arm_torque(command),
     }
+
+
+measurements.uses_start = True
 
 
 def rollout(params: Params, terrain: Terrain, state0: State, inputs: Inputs, *,
@@ -141,17 +152,23 @@ def rollout(params: Params, terrain: Terrain, state0: State, inputs: Inputs, *,
     if K % record_every:
         raise ValueError(f"number of intervals {K} is not a multiple of record_every={record_every}")
 
+    step_from, start0 = _first_same_as_last(rover, scheme, step, params, ref, terrain, state0)
+    policy_start = _uses_start(policy) and start0 is not None
+    record_start = _uses_start(record) and start0 is not None
+
     def interval(carry, xs):
-        state, pstate = carry
+        state, start, pstate = carry
         t, dt, u = xs
         if policy is None:
             command = u
+        elif policy_start:
+            command, pstate = policy(params, ref, terrain, state, t, u, pstate, start=start)
         else:
             command, pstate = policy(params, ref, terrain, state, t, u, pstate)
         h = dt / substeps
 
-        def sub(s, _):
-            return step(params, ref, terrain, law, command, s, h, classic), None
+        def sub(c, _):
+            return step_from(params, ref, terrain, law, command, *c, h, classic), None
 
         if substeps == 1:
             # No scan of length one: inside the checkpointed interval it is one more loop
@@ -159,10 +176,10 @@ def rollout(params: Params, terrain: Terrain, state0: State, inputs: Inputs, *,
             # residual stack. Measured (2-core AMD, float32, alternating runs): the batch-64
             # closed-loop gradient of `rover-jax bench` compiled in 89-90 s against 105-131 s
             # and cost 5.7-7.0x the forward pass against 8.0-10.8x.
-            state = sub(state, None)[0]
+            state, start = sub((state, start), None)[0]
         else:
-            state, _ = jax.lax.scan(sub, state, None, length=substeps)
-        return (state, pstate), command
+            (state, start), _ = jax.lax.scan(sub, (state, start), None, length=substeps)
+        return (state, start, pstate), command
 
     if checkpoint:
         interval = jax.checkpoint(interval, policy=_SAVE_SOLVED)
@@ -175,16 +192,44 @@ def rollout(params: Params, terrain: Terrain, state0: State, inputs: Inputs, *,
             last = jax.tree_util.tree_map(lambda c: c[-1], commands)
         if record is None:
             return carry, None
+        if record_start:
+            return carry, record(params, ref, terrain, law, last, carry[0], start=carry[1])
         return carry, record(params, ref, terrain, law, last, carry[0])
 
     xs = (inputs.t, inputs.dt, inputs.u)
     if record_every > 1:
         xs = jax.tree_util.tree_map(
             lambda a: a.reshape((K // record_every, record_every) + a.shape[1:]), xs)
-    (state, pstate), records = jax.lax.scan(group, (state0, policy_state), xs)
+    (state, _, pstate), records = jax.lax.scan(group, (state0, start0, policy_state), xs)
     return state, pstate, records
+
+
+def _uses_start(fn) -> bool:
+    """Whether a policy or record function takes the step's start evaluation as `start=`
+    (it says so with a true `uses_start` attribute)."""
+    return bool(getattr(fn, "uses_start", False))
+
+
+def _first_same_as_last(rover: Rover, scheme: str, step, params, ref, terrain, state0):
+    """(step_from, start0): the rover's step in its first-same-as-last form and the start
+    evaluation of the initial state, or for a scheme without that form the plain step wrapped
+    to carry nothing (None).
+
+    Carrying the last stage's evaluation into the next step saves one kinematics and one
+    mass-matrix factorisation a step, and, handed to the policy and the records, theirs too.
+    Reverse mode then keeps it with each interval's starting state (137 numbers on the planar
+    rover instead of 12)."""
+    fsal = rover.first_same_as_last(scheme)
+    if fsal is None:
+        def step_from(params_, ref_, terrain_, law, command, state, start, h, classic):
+            return step(params_, ref_, terrain_, law, command, state, h, classic), start
+
+        return step_from, None
+    start_fn, step_from = fsal
+    return step_from, start_fn(params, ref, terrain, state0)
 
 
 PLANAR = Rover(name="planar", step=SCHEMES.__getitem__, reference=static_equilibrium,
                measurements=measurements, initial_state=initial_state, default_law=OpenLoop,
-               inputs=PLANAR_INPUTS, outputs=PLANAR_OUTPUTS)
+               inputs=PLANAR_INPUTS, outputs=PLANAR_OUTPUTS,
+               first_same_as_last=FIRST_SAME_AS_LAST.get)

@@ -3,6 +3,8 @@ run, and the stiff force-loop case of MODEL.md section 8 at the natural 1 ms con
 
 from __future__ import annotations
 
+import importlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -180,3 +182,94 @@ def test_rk4_at_control_period_is_not_accurate(stiff_reference):
     rel = np.abs(out - ref) / np.abs(ref)
     print(f"\nrk4 dt=1e-3 (X, w_F, w_R) = {out}; rel. error {rel}")
     assert (not np.all(np.isfinite(out))) or np.max(rel) > 1e-2
+
+
+# --------------------------------------------------------------------------------------------
+# First same as last: a rollout carries each step's last-stage evaluation into the next step
+
+
+def _without_first_same_as_last():
+    import dataclasses
+
+    rollout_lib = importlib.import_module("rover_jax.rollout")
+
+    return dataclasses.replace(rollout_lib.PLANAR, first_same_as_last=lambda scheme: None)
+
+
+def test_step_hands_on_the_start_of_the_state_it_returns():
+    """`imex_step_from` returns the new state's `StepStart` (kinematics at the final chassis
+    rates, mass matrix and its factor), equal to one evaluated from scratch at that state."""
+    state = rover_jax.initial_state(P, 1.0)
+    law, command = OpenLoop(), jnp.array([40.0, 10.0, REF.tau_hold])
+    start = integrators.imex_start(P, REF, SINE, state)
+    for _ in range(3):  # off the initial equilibrium, with a moving chassis and springs
+        state, start = integrators.imex_step_from(P, REF, SINE, law, command, state, start,
+                                                  1e-3)
+    fresh = integrators.imex_start(P, REF, SINE, state)
+    carried, expected = jax.tree_util.tree_leaves(start), jax.tree_util.tree_leaves(fresh)
+    assert jax.tree_util.tree_structure(start) == jax.tree_util.tree_structure(fresh)
+    assert len(carried) > 10
+    for a, b in zip(carried, expected):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * float(jnp.max(jnp.abs(b))))
+    assert float(jnp.max(jnp.abs(fresh.kin.vel))) > 0.5  # rates that matter
+
+
+def test_rollout_with_carried_start_equals_the_plain_steps():
+    """The rollout's carried evaluations (steps, controller, records) give the trajectory,
+    records and controller statistics of a rollout that evaluates everything afresh."""
+    from rover_jax import controller as C
+    rollout_lib = importlib.import_module("rover_jax.rollout")
+    from rover_jax import trajectories as T
+
+    inputs = rover_jax.uniform_inputs(
+        jnp.tile(jnp.array([30.0, 20.0, float(REF.tau_hold)]), (200, 1)), 1e-3)
+    state0 = rover_jax.initial_state(P, 0.5)
+    runs = [rover_jax.rollout(P, SINE, state0, inputs, ref=REF, rover=rover)
+            for rover in (None, _without_first_same_as_last())]
+    kin0 = C.controller_model(P, REF, FLAT, *jax.tree_util.tree_leaves(state0))[0]
+    x0 = C.task(kin0, state0.q, state0.qd)[0]
+    traj = T.combine(T.constant(x0), T.polynomial_move(jnp.zeros(3), jnp.array([1.0, 0.0, 0.05]),
+                                                       0.0, 1.0))
+    closed = [C.closed_loop_rollout(P, C.paper_gains(), FLAT, traj, 0.2, ref=REF)]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(rollout_lib, "PLANAR", _without_first_same_as_last())
+        closed.append(C.closed_loop_rollout(P, C.paper_gains(), FLAT, traj, 0.2, ref=REF))
+    for a, b in ((runs[0], runs[1]), (closed[0], closed[1])):
+        la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+        assert len(la) == len(lb) > 10
+        for x, y in zip(la, lb):
+            scale = 1.0 + float(jnp.max(jnp.abs(y)))
+            np.testing.assert_allclose(x, y, rtol=1e-10, atol=1e-10 * scale)
+    assert float(closed[0].final_state.q[0]) > 0.02  # the controller moved the rover
+
+
+def test_rollout_evaluates_the_kinematics_twice_a_step(monkeypatch):
+    """Traced kinematics: once for the initial state and once in the stage scan (which the
+    two implicit stages share), with the first stage, the controller and the records reusing
+    the carried one. Without the carry a closed-loop rollout with records traces four a
+    step (controller, stage 1, stages 2-3, records)."""
+    from rover_jax import controller as C
+    from rover_jax import model
+    rollout_lib = importlib.import_module("rover_jax.rollout")
+    from rover_jax import trajectories as T
+
+    calls = []
+    inner = model.chassis_kinematics
+
+    def counted(*args):
+        calls.append(1)
+        return inner(*args)
+
+    monkeypatch.setattr(model, "chassis_kinematics", counted)
+    traj = T.constant(jnp.zeros(3))
+
+    def traced(rover_planar):
+        calls.clear()
+        monkeypatch.setattr(rollout_lib, "PLANAR", rover_planar)
+        jax.make_jaxpr(lambda p: C.closed_loop_rollout(p, C.paper_gains(), FLAT, traj, 0.01,
+                                                        ref=REF).records)(P)
+        return len(calls)
+
+    planar, plain_planar = rollout_lib.PLANAR, _without_first_same_as_last()
+    assert traced(plain_planar) == 4
+    assert traced(planar) == 2
