@@ -128,7 +128,7 @@ def _forces(params, kin, law, command, omega, classic):
 
 
 def _implicit_stage(params, ref, terrain, law, command, q, qbd_explicit, base, h, guess,
-                    react_guess, classic):
+                    react_guess, contact_guess, classic):
     """One implicit stage: the spin rates omega = base + h omega'(omega) and the chassis rates
     qbd = qbd_explicit + h * M^-1 Q_w, solved together, where Q_w is every generalised force
     that depends on the spin rates: the tyre tractions (through the wheel centres, and as
@@ -149,7 +149,8 @@ def _implicit_stage(params, ref, terrain, law, command, q, qbd_explicit, base, h
     qbd = qbd_explicit + h * react_guess
     # The chassis block only: a full state assembled from qbd and the guess would be split
     # again inside, a concatenate and a split more for reverse mode to transpose.
-    kin = model.chassis_kinematics(params, ref, terrain, jnp.split(q, [4])[0], qbd)
+    kin = model.chassis_kinematics(params, ref, terrain, jnp.split(q, [4])[0], qbd,
+                                   contact_guess)
     Mf = model.factor4(model.mass_matrix(params, kin))
 
     def sweep(carry, iterations):
@@ -242,6 +243,8 @@ def imex_step_from(params, ref, terrain, law, command, state: State, start: Step
     F1 = model.tyre_traction(params, kin1, w_n, classic)
     r1 = model.spd_solve4(Mf1, _spin_dependent_forces(params, kin1, F1, jnp.zeros_like(w_n)))
     dq1 = qd
+    p1 = model.unstack(kin1.pos)
+    W_x1, X_n = jnp.stack([p1[4], p1[6]]), jnp.split(q, [1])[0]
 
     # Stages 2 and 3 have one structure; a two-iteration scan traces it once (half the
     # compiled code). Row i of the coefficients combines stage 1 and the previous implicit
@@ -256,9 +259,11 @@ def imex_step_from(params, ref, terrain, law, command, state: State, start: Step
         q_i = q + dt * (c[0] * dq1 + c[1] * dq_prev)
         qbd_explicit = qbd_n + dt * (c[0] * a1 + c[1] * a_prev + c[2] * r_prev)
         base = w_n + dt * c[2] * g_prev
+        # The wheels' contacts are near the step's start ones, moved with the chassis.
+        contact_guess = W_x1 + (jnp.split(q_i, [1])[0] - X_n)
         w_i, g_i, qbd_i, kin_i, Mf_i, r_i = _implicit_stage(
             params, ref, terrain, law, command, q_i, qbd_explicit, base, h, w_prev, r_prev,
-            classic)
+            contact_guess, classic)
         a_i = _slow_acceleration(params, kin_i, Mf_i, tau_arm)
         dq_i = jnp.concatenate([qbd_i, w_i])
         return (dq_i, a_i, r_i, g_i, w_i, StepStart(kin_i, Mf_i)), q_i

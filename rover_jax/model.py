@@ -65,7 +65,7 @@ def _attach_points(params: Params, ref: StaticRef, qb):
     return A_x, A_z, a
 
 
-def local_terrain(params: Params, ref: StaticRef, terrain: Terrain, qb):
+def local_terrain(params: Params, ref: StaticRef, terrain: Terrain, qb, guess=None):
     """Taylor coefficients (x_c, h, h', h'') of the terrain at each wheel's contact, (2,) each.
 
     The contact abscissa x_c is found on the primal values only (it is an expansion point,
@@ -76,6 +76,11 @@ def local_terrain(params: Params, ref: StaticRef, terrain: Terrain, qb):
     to rounding. The kinematics then use the quadratic about x_c, which has the terrain's
     value, slope and curvature at the contact to that precision, so positions, Jacobians and
     velocity-product terms are exact, while every derivative pass reuses the same reads.
+
+    guess: (2,) abscissae near the contacts (a nearby configuration's wheel centres). The
+    first read is then there instead of at the attach point, and the second read is at the
+    contact to rounding: a millimetre from the contact the first read leaves the terrain's
+    third derivative times delta^3 / 6, about 1e-10 m on a 2 cm, 2 m sine.
     """
     A_x, A_z, a = _attach_points(params, ref, jax.lax.stop_gradient(qb))
     A_x, A_z, a = jax.lax.stop_gradient((A_x, A_z, a))
@@ -90,7 +95,10 @@ def local_terrain(params: Params, ref: StaticRef, terrain: Terrain, qb):
         x_new = A_x + _strut_length(A_x, A_z, ca, sa, R, (x_c,) + taylor(x_c)) * sa
         return x_new.astype(A_x.dtype)  # a float64 terrain under a float32 rover
 
-    x_c = jax.lax.fori_loop(0, _CONTACT_READS - 1, better_contact, A_x)
+    if guess is None:
+        x_c = jax.lax.fori_loop(0, _CONTACT_READS - 1, better_contact, A_x)
+    else:
+        x_c = jax.lax.fori_loop(0, 1, better_contact, jax.lax.stop_gradient(guess))
     x_c = checkpoint_name(jax.lax.stop_gradient(x_c), SOLVED)
     return (x_c,) + taylor(x_c)
 
@@ -259,7 +267,8 @@ def kinematics(params: Params, ref: StaticRef, terrain: Terrain, q, qd) -> Kinem
     return chassis_kinematics(params, ref, terrain, qb, qbd)
 
 
-def chassis_kinematics(params: Params, ref: StaticRef, terrain: Terrain, qb, qbd) -> Kinematics:
+def chassis_kinematics(params: Params, ref: StaticRef, terrain: Terrain, qb, qbd,
+                       contact_guess=None) -> Kinematics:
     """`kinematics` from the chassis and arm block alone, q_b = (X, Z, theta, psi) and its
     rates (4,) each: the wheel angles and spin rates do not enter. Hand-derived.
 
@@ -271,7 +280,7 @@ def chassis_kinematics(params: Params, ref: StaticRef, terrain: Terrain, qb, qbd
     where kappa is the part of the acceleration with q'' = 0.
     """
     X, Z, theta, psi = unstack(qb)
-    x_c, h0, h1c, h2 = local_terrain(params, ref, terrain, qb)
+    x_c, h0, h1c, h2 = local_terrain(params, ref, terrain, qb, contact_guess)
     a = ref.theta0 + theta
     ca, sa = jnp.cos(a), jnp.sin(a)
     z_c = ref.z_s + Z
