@@ -24,6 +24,7 @@ from jax.ad_checkpoint import checkpoint_name
 from ._newton import SOLVED
 from .params import Params
 from .terrain import Terrain, friction_scale, height, height_taylor
+from .trig import cos_sin
 from .tyre import longitudinal_force
 
 # Terrain reads that place the expansion point of the terrain at each contact
@@ -60,8 +61,9 @@ def _attach_points(params: Params, ref: StaticRef, qb):
     a = ref.theta0 + theta
     z_c = ref.z_s + Z
     half = 0.5 * params.L0
-    A_x = X + jnp.stack([half, -half]) * jnp.cos(a)
-    A_z = z_c + jnp.stack([half, -half]) * jnp.sin(a)
+    ca, sa = cos_sin(a)
+    A_x = X + jnp.stack([half, -half]) * ca
+    A_z = z_c + jnp.stack([half, -half]) * sa
     return A_x, A_z, a
 
 
@@ -85,7 +87,7 @@ def local_terrain(params: Params, ref: StaticRef, terrain: Terrain, qb, guess=No
     A_x, A_z, a = _attach_points(params, ref, jax.lax.stop_gradient(qb))
     A_x, A_z, a = jax.lax.stop_gradient((A_x, A_z, a))
     R = jax.lax.stop_gradient(radii(params))
-    ca, sa = jnp.cos(a), jnp.sin(a)
+    ca, sa = cos_sin(a)
     taylor = jax.vmap(lambda x: height_taylor(terrain, x))
     # A loop, not unrolled: XLA on CPU would fuse the reads into one kernel and, since each
     # read's gather index comes from the previous read, recompute that chain once per
@@ -282,10 +284,12 @@ def chassis_kinematics(params: Params, ref: StaticRef, terrain: Terrain, qb, qbd
     X, Z, theta, psi = unstack(qb)
     x_c, h0, h1c, h2 = local_terrain(params, ref, terrain, qb, contact_guess)
     a = ref.theta0 + theta
-    ca, sa = jnp.cos(a), jnp.sin(a)
+    # Cosines and sines as arithmetic that fuses (`rover_jax.trig`): XLA's own are evaluated
+    # again in every fusion that uses them, about a dozen here.
+    ca, sa = cos_sin(a)
     z_c = ref.z_s + Z
     b = a + psi
-    cb, sb = jnp.cos(b), jnp.sin(b)
+    cb, sb = cos_sin(b)
     half_arm = 0.5 * params.L
     one, zero = jnp.ones_like(X), jnp.zeros_like(X)
 
