@@ -271,13 +271,44 @@ class TaskModel(NamedTuple):
     Gamma_JT: jax.Array
 
 
+def structured_inverses(J, H):
+    """(P, p) of `generalised_inverse` ("consistent") and W = (Gamma J^T)^-1 Gamma, in closed
+    form for this task's Jacobian.
+
+    The task rows are X, theta and z_ee = 2 z_arm - z_c, so J = [[1, 0, 0, 0], [0, 0, 1, 0],
+    [0, 1, l, l]] with l = L cos(theta0 + theta + psi), whatever the state. Solving
+    [J; H_Z] y = r row by row: y_X = r_0, y_theta = r_1, y_Z = r_2 - l r_1 - l y_psi and
+    y_psi = (r_3 - H_ZX r_0 + (l H_ZZ - H_Ztheta) r_1 - H_ZZ r_2) / (H_Zpsi - l H_ZZ);
+    Gamma J^T = [[1, 0, 0], [0, 1, l], [0, 0, l]] has the inverse [[1, 0, 0], [0, 1, -1],
+    [0, 0, 1/l]]. Both are singular only where the general ones are (l = 0: an upright arm
+    cannot move z_ee). Replaces two pivoted eliminations, whose derivatives were the largest
+    part of the closed-loop gradient (`test_structured_inverses_equal_the_eliminations`)."""
+    l = model.entries(J)[2][2]
+    H_ZX, H_ZZ, H_Zth, H_Zpsi = model.unstack(model.unstack(H)[1])
+    inv = 1.0 / (H_Zpsi - l * H_ZZ)
+    y_psi = (-H_ZX * inv, (l * H_ZZ - H_Zth) * inv, -H_ZZ * inv)
+    one, zero = jnp.ones_like(l), jnp.zeros_like(l)
+    P = jnp.stack([jnp.stack([one, zero, zero]),
+                   jnp.stack([-l * y_psi[0], -l - l * y_psi[1], one - l * y_psi[2]]),
+                   jnp.stack([zero, one, zero]),
+                   jnp.stack(y_psi)])
+    p = jnp.stack([zero, -l * inv, zero, inv])
+    W = jnp.stack([jnp.stack([one, zero, zero, zero]), jnp.stack([zero, zero, one, -one]),
+                   jnp.stack([zero, zero, zero, 1.0 / l])])
+    return P, p, W
+
+
 def task_model(H, C, G, J, Jd_qd, inverse: str = "consistent") -> TaskModel:
     """Eq 56-58: H~ = (Gamma J^T)^-1 Gamma H P, C~ = (Gamma J^T)^-1 Gamma (C - H p C_Z) - H~ J'q',
-    G~ = (Gamma J^T)^-1 Gamma (G - H p G_Z), with (P, p) from `generalised_inverse`."""
+    G~ = (Gamma J^T)^-1 Gamma (G - H p G_Z), with (P, p) from `generalised_inverse` (in closed
+    form for the consistent inverse, `structured_inverses`)."""
     Gamma = jnp.asarray(GAMMA, H.dtype)
-    P, p = generalised_inverse(J, H, inverse)
     Gamma_JT = mm(Gamma, J.T)
-    W = solve_small(Gamma_JT, Gamma)
+    if inverse == "consistent":
+        P, p, W = structured_inverses(J, H)
+    else:
+        P, p = generalised_inverse(J, H, inverse)
+        W = solve_small(Gamma_JT, Gamma)
     Hp = mm(H, p)
     H_t = mm(mm(W, H), P)
     C_t = mm(W, C - Hp * model.unstack(C)[1]) - mm(H_t, Jd_qd)

@@ -226,3 +226,33 @@ def test_solve_small_pivots_and_its_gradient_equals_lapack_solve(n):
     B = jnp.asarray(rng.normal(size=(n, 2)))
     np.testing.assert_allclose(C.solve_small(Aj, B), np.linalg.solve(A, np.asarray(B)),
                                rtol=1e-9, atol=1e-9)
+
+
+def test_structured_inverses_equal_the_eliminations():
+    """`structured_inverses` (closed form for this task's Jacobian) equals the pivoted
+    eliminations it replaces, [J; H_Z]^-1 and (Gamma J^T)^-1 Gamma, and so does their
+    derivative, over states with the arm in every quadrant and on a sine terrain."""
+    terrain = T.sine(0.05, 2.0)
+    rng = np.random.default_rng(3)
+    Gamma = jnp.asarray(C.GAMMA)
+
+    def both(q, qd):
+        kin, H, _, _ = C.controller_model(PARAMS, REF, terrain, q, qd)
+        _, J, _ = C.task(kin, q, qd)
+        P, p = C.generalised_inverse(J, H, "consistent")
+        general = (P, p, C.solve_small(C.mm(Gamma, J.T), Gamma))
+        return general, C.structured_inverses(J, H)
+
+    for _ in range(6):
+        q = jnp.asarray([rng.uniform(-1, 1), rng.uniform(-0.02, 0.02), rng.uniform(-0.2, 0.2),
+                         rng.uniform(-3.0, 3.0), 0.0, 0.0])
+        qd = jnp.asarray(rng.normal(size=6))
+        general, structured = both(q, qd)
+        assert float(jnp.max(jnp.abs(structured[0]))) > 0.5
+        for a, b in zip(general, structured):
+            np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12)
+        dq = jnp.asarray(rng.normal(size=6))
+        t_general = jax.jvp(lambda x: both(x, qd)[0], (q,), (dq,))[1]
+        t_structured = jax.jvp(lambda x: both(x, qd)[1], (q,), (dq,))[1]
+        for a, b in zip(t_general, t_structured):
+            np.testing.assert_allclose(b, a, rtol=1e-10, atol=1e-10)
