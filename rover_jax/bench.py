@@ -149,8 +149,11 @@ def _compile(fn, *args):
     return compiled, time.perf_counter() - t0
 
 
-def _time(compiled, *args, repeats: int = 1) -> float:
-    _block(compiled(*args))  # warm (allocations, thread pools)
+def _time(compiled, *args, repeats: int = 1, warm: bool = True) -> float:
+    """Fastest of `repeats` calls, after a warm-up call (allocations, thread pools) unless
+    the caller has just made one."""
+    if warm:
+        _block(compiled(*args))
     best = float("inf")
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -199,15 +202,17 @@ def measure_grad(dtype_name: str, batch: int, steps: int) -> float:
     return t_grad / t_fwd
 
 
-def _alternate(fwd, grad, args, rounds: int = GRAD_ROUNDS):
-    """(fastest forward, fastest gradient) of `rounds` alternating timings of each: the
-    host's load moves both, by up to 2x from one call to the next on the 2-core machine."""
-    _block(fwd(*args))
-    _block(grad(*args))
+def _alternate(fwd, grad, args, rounds: int = GRAD_ROUNDS, warm: bool = True):
+    """(fastest forward, fastest gradient) of `rounds` alternating timings of each, after a
+    warm-up call of each unless the caller has made them: the host's load moves both, by up
+    to 2x from one call to the next on the 2-core machine."""
+    if warm:
+        _block(fwd(*args))
+        _block(grad(*args))
     t_fwd = t_grad = float("inf")
     for _ in range(rounds):
-        t_fwd = min(t_fwd, _time(fwd, *args))
-        t_grad = min(t_grad, _time(grad, *args))
+        t_fwd = min(t_fwd, _time(fwd, *args, warm=False))
+        t_grad = min(t_grad, _time(grad, *args, warm=False))
     return t_fwd, t_grad
 
 
@@ -267,16 +272,11 @@ def measure_closed_loop(dtype_name: str, batches, steps: int):
         made = bench_fn(batch=B, steps=steps, dtype=dtype_name)
         # The controller hands back (jitted function, its arguments).
         fn, fn_args = made if isinstance(made, tuple) else (made, ())
-        run = lambda: jax.block_until_ready(fn(*fn_args))
         t0 = time.perf_counter()
-        run()
+        _block(fn(*fn_args))
         _log(f"{dtype_name} closed loop batch {B:5d}: compile+first run "
              f"{time.perf_counter() - t0:.1f} s")
-        elapsed = float("inf")
-        for _ in range(THROUGHPUT_REPEATS):
-            t0 = time.perf_counter()
-            run()
-            elapsed = min(elapsed, time.perf_counter() - t0)
+        elapsed = _time(fn, *fn_args, repeats=THROUGHPUT_REPEATS, warm=False)
         rates[str(B)] = B * steps / elapsed
         _log(f"{dtype_name} closed loop batch {B:5d}: {rates[str(B)]:12.4g} rover-steps/s")
     return rates
@@ -294,7 +294,7 @@ def measure_closed_loop_grad(dtype_name: str, batch: int, steps: int):
     _block(fwd(*args))
     _block(grad(*args))
     c = time.perf_counter() - t0
-    t_fwd, t_grad = _alternate(fwd, grad, args)
+    t_fwd, t_grad = _alternate(fwd, grad, args, warm=False)
     _log(f"{dtype_name} closed-loop gradient: {t_grad / t_fwd:.2f} x forward "
          f"(compile {c:.1f} s)")
     return t_grad / t_fwd

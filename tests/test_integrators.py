@@ -3,6 +3,7 @@ run, and the stiff force-loop case of MODEL.md section 8 at the natural 1 ms con
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 
 import jax
@@ -11,7 +12,9 @@ import numpy as np
 import pytest
 
 import rover_jax
-from rover_jax import integrators
+from rover_jax import controller as C
+from rover_jax import integrators, model
+from rover_jax import trajectories as T
 from rover_jax.actuators import ForceLoop, OpenLoop
 
 from _scenarios import (FLAT, P, REF, SINE, arm_pd_policy, make_integrator, parabola,
@@ -188,11 +191,11 @@ def test_rk4_at_control_period_is_not_accurate(stiff_reference):
 # First same as last: a rollout carries each step's last-stage evaluation into the next step
 
 
+# The module, not the `rover_jax.rollout` function the package exports under that name.
+rollout_lib = importlib.import_module("rover_jax.rollout")
+
+
 def _without_first_same_as_last():
-    import dataclasses
-
-    rollout_lib = importlib.import_module("rover_jax.rollout")
-
     return dataclasses.replace(rollout_lib.PLANAR, first_same_as_last=lambda scheme: None)
 
 
@@ -217,10 +220,6 @@ def test_step_hands_on_the_start_of_the_state_it_returns():
 def test_rollout_with_carried_start_equals_the_plain_steps():
     """The rollout's carried evaluations (steps, controller, records) give the trajectory,
     records and controller statistics of a rollout that evaluates everything afresh."""
-    from rover_jax import controller as C
-    rollout_lib = importlib.import_module("rover_jax.rollout")
-    from rover_jax import trajectories as T
-
     inputs = rover_jax.uniform_inputs(
         jnp.tile(jnp.array([30.0, 20.0, float(REF.tau_hold)]), (200, 1)), 1e-3)
     state0 = rover_jax.initial_state(P, 0.5)
@@ -248,11 +247,6 @@ def test_rollout_evaluates_the_kinematics_twice_a_step(monkeypatch):
     two implicit stages share), with the first stage, the controller and the records reusing
     the carried one. Without the carry a closed-loop rollout with records traces four a
     step (controller, stage 1, stages 2-3, records)."""
-    from rover_jax import controller as C
-    from rover_jax import model
-    rollout_lib = importlib.import_module("rover_jax.rollout")
-    from rover_jax import trajectories as T
-
     calls = []
     inner = model.chassis_kinematics
 
