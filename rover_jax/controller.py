@@ -352,7 +352,7 @@ def traction_matrix(params: Params, kin: model.Kinematics):
 
 def condition_number(B):
     """2-norm condition number of a 2x2 matrix (closed form)."""
-    fro2 = jnp.sum(B * B)
+    fro2 = model.small_sum(model.small_sum(B * B))
     (B00, B01), (B10, B11) = model.entries(B)
     det = B00 * B11 - B01 * B10
     disc = jnp.sqrt(jnp.maximum(fro2 * fro2 - 4.0 * det * det, 0.0))
@@ -369,7 +369,7 @@ def traction_split(B, F_X, tau_theta, normal_load, split_damping):
     difference mode's moment arm (~1 mm on level ground) and r the moment not given by alpha s.
     lambda = 0 gives B^-1 exactly.
     """
-    s = normal_load / jnp.sum(normal_load)
+    s = normal_load / model.small_sum(normal_load)
     n = jnp.array([1.0, -1.0], B.dtype)
     B0, B1 = model.unstack(B)
     b0s, b0n = mm(B0, s), mm(B0, n)

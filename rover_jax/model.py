@@ -176,6 +176,15 @@ def vecmat(x, A):
     return sum(xi * a for xi, a in zip(unstack(x), unstack(A)))
 
 
+def small_sum(x, axis: int = 0):
+    """Sum over a short axis written out term by term: under vmap XLA's CPU backend hands
+    every reduction to a YNNPACK kernel, which took 20-36 us to add the two wheels' terms of
+    a batch of 2048 rovers, where the same add fused with its neighbours takes about 2 us
+    (nine such sums were 11% of an open-loop step)."""
+    parts = unstack(x, axis)
+    return sum(parts[1:], parts[0])
+
+
 def small_matmul(A, B):
     """A @ B for small matrices or vectors, written out term by term (see `matvec`): under
     vmap one batched 3x4 by 4x4 product ran at 0.8 us a rover, 18% of the kernel time of a
@@ -424,7 +433,7 @@ def traction_forces(kin: Kinematics, traction):
 def motor_forces(torques, tau_arm):
     """(4,) reaction of the wheel motors on the chassis pitch and the arm torque on psi."""
     zero = jnp.zeros_like(tau_arm)
-    return jnp.stack([zero, zero, jnp.sum(torques) + zero, tau_arm])
+    return jnp.stack([zero, zero, small_sum(torques) + zero, tau_arm])
 
 
 def generalized_forces(params: Params, kin: Kinematics, traction, torques, tau_arm):
@@ -492,7 +501,7 @@ def solve_spd4(M, b):
 def spin_reaction_force(params: Params, spin_acceleration):
     """(4,) generalised force on q_b of the motors' reaction J_wi phi_i'' on the chassis: the
     part of T_i = J_wi phi_i'' + R_i F_xi that does not pass through the tyre."""
-    J = jnp.sum(wheel_inertias(params) * spin_acceleration)
+    J = small_sum(wheel_inertias(params) * spin_acceleration)
     zero = jnp.zeros_like(J)
     return jnp.stack([zero, zero, J, zero])
 
