@@ -16,6 +16,48 @@ from jax.ad_checkpoint import checkpoint_name
 SOLVED = "solved_iterate"
 
 
+def lockstep_while(step, state, consts, iterations: int):
+    """Iterate (state, done) = step(state, consts) at most `iterations` times, stopping once
+    `done` holds everywhere; returns the last state.
+
+    `step` must be elementwise in every batch axis that a caller's vmap adds, and must leave
+    a converged element where it is (a Newton step from a root). Under vmap the loop then runs
+    the batch in lockstep: one test of `done` over every lane per iteration, and the step
+    applied to all of them. `lax.while_loop` batched by vmap instead carries a per-lane
+    predicate and iteration count and selects between the old and new value of every carried
+    array in every iteration: in the planar spin solve those selects, counters and copies were
+    9 of the 36 fused loops an iteration ran. Lanes that converged early take the extra
+    iterations, so results move at the Newton tolerance's level, as with `per_device`.
+    Gradients: none pass through the loop (callers run it on stop-gradient inputs and take
+    one differentiable step from its result)."""
+
+    def plain(state, consts):
+        def body(carry):
+            k, s, _ = carry
+            s, done = step(s, consts)
+            return k + 1, s, jnp.all(done)
+
+        def unfinished(carry):
+            return (carry[0] < iterations) & ~carry[2]
+
+        return jax.lax.while_loop(unfinished, body, (0, state, False))[1]
+
+    run = jax.custom_batching.custom_vmap(plain)
+
+    @run.def_vmap
+    def _batched(axis_size, in_batched, state, consts):
+        state_batched, consts_batched = in_batched
+        state = jax.tree_util.tree_map(
+            lambda x, b: x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)),
+            state, state_batched)
+        axes = jax.tree_util.tree_map(lambda b: 0 if b else None, consts_batched)
+        lanes = jax.vmap(step, in_axes=(0, axes))
+        out = lockstep_while(lanes, state, consts, iterations)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return run(state, consts)
+
+
 def safeguarded_newton(residual, args, lo, hi, guess, iterations: int):
     """Solve residual(w, args) = 0 elementwise for w in the bracket [lo, hi] (at most
     `iterations` iterations).

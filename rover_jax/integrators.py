@@ -31,7 +31,7 @@ import jax.numpy as jnp
 from jax.ad_checkpoint import checkpoint_name
 
 from . import model
-from ._newton import SOLVED
+from ._newton import SOLVED, lockstep_while
 from .model import State
 from .tyre import longitudinal_force
 
@@ -96,23 +96,19 @@ def solve_spin(params, kin, law, command, base, h, guess, classic=False,
 
     tol = _newton_tolerance(base_sg.dtype)
 
-    def body(carry):
-        k, w, lo, hi, _ = carry
-        r, dr = jax.jvp(lambda x: residual(x, args_sg, base_sg, h_sg), (w,), (ones,))
+    def step(state, consts):
+        w, lo, hi = state
+        a, b, hh = consts
+        r, dr = jax.jvp(lambda x: residual(x, a, b, hh), (w,), (jnp.ones_like(w),))
         lo = jnp.where(r < 0, w, lo)
         hi = jnp.where(r > 0, w, hi)
         w_new = w - r / dr
         inside = (w_new >= lo) & (w_new <= hi)
         w_new = jnp.where(inside, w_new, 0.5 * (lo + hi))
-        done = jnp.all(inside & (jnp.abs(w_new - w) <= tol * (1.0 + jnp.abs(w))))
-        return k + 1, w_new, lo, hi, done
-
-    def unfinished(carry):
-        k, _, _, _, done = carry
-        return (k < iterations) & ~done
+        return (w_new, lo, hi), inside & (jnp.abs(w_new - w) <= tol * (1.0 + jnp.abs(w)))
 
     w0 = jnp.clip(jax.lax.stop_gradient(guess), lo, hi)
-    _, w, _, _, _ = jax.lax.while_loop(unfinished, body, (0, w0, lo, hi, False))
+    w, _, _ = lockstep_while(step, (w0, lo, hi), (args_sg, base_sg, h_sg), iterations)
     w = checkpoint_name(jax.lax.stop_gradient(w), SOLVED)
     # One differentiable Newton step from the solution: exact first derivatives (implicit
     # function theorem), since the residual vanishes there.
