@@ -20,16 +20,16 @@ def lockstep_while(step, state, consts, iterations: int):
     """Iterate (state, done) = step(state, consts) at most `iterations` times, stopping once
     `done` holds everywhere; returns the last state.
 
-    `step` must be elementwise in every batch axis that a caller's vmap adds, and must leave
-    a converged element where it is (a Newton step from a root). Under vmap the loop then runs
-    the batch in lockstep: one test of `done` over every lane per iteration, and the step
-    applied to all of them. `lax.while_loop` batched by vmap instead carries a per-lane
-    predicate and iteration count and selects between the old and new value of every carried
-    array in every iteration: in the planar spin solve those selects, counters and copies were
-    9 of the 36 fused loops an iteration ran. Lanes that converged early take the extra
-    iterations, so results move at the Newton tolerance's level, as with `per_device`.
-    Gradients: none pass through the loop (callers run it on stop-gradient inputs and take
-    one differentiable step from its result)."""
+    `step` must be elementwise in every batch axis that a caller's vmap adds, and must keep
+    an element that is done where it is (carry a mask of them and select the old value, as
+    `integrators.solve_spin` does), so that each lane's result does not depend on how long
+    the others take. Under vmap the loop then runs the batch in lockstep: one test of `done`
+    over every lane per iteration, and the step applied to all of them. `lax.while_loop`
+    batched by vmap instead carries a per-lane predicate and iteration count and selects
+    between the old and new value of every carried array in every iteration: in the planar
+    spin solve those selects, counters and copies were 9 of the 36 fused loops an iteration
+    ran. Gradients: none pass through the loop (callers run it on stop-gradient inputs and
+    take one differentiable step from its result)."""
 
     def plain(state, consts):
         def body(carry):

@@ -97,7 +97,10 @@ def solve_spin(params, kin, law, command, base, h, guess, classic=False,
     tol = _newton_tolerance(base_sg.dtype)
 
     def step(state, consts):
-        w, lo, hi = state
+        # A wheel whose iteration has converged keeps its value (`frozen`), so under vmap,
+        # where the loop runs until every wheel of the batch has converged, each wheel's
+        # result is what it would be alone, whatever its neighbours do.
+        w, lo, hi, frozen = state
         a, b, hh = consts
         r, dr = jax.jvp(lambda x: residual(x, a, b, hh), (w,), (jnp.ones_like(w),))
         lo = jnp.where(r < 0, w, lo)
@@ -105,10 +108,12 @@ def solve_spin(params, kin, law, command, base, h, guess, classic=False,
         w_new = w - r / dr
         inside = (w_new >= lo) & (w_new <= hi)
         w_new = jnp.where(inside, w_new, 0.5 * (lo + hi))
-        return (w_new, lo, hi), inside & (jnp.abs(w_new - w) <= tol * (1.0 + jnp.abs(w)))
+        frozen_new = frozen | (inside & (jnp.abs(w_new - w) <= tol * (1.0 + jnp.abs(w))))
+        return (jnp.where(frozen, w, w_new), lo, hi, frozen_new), frozen_new
 
     w0 = jnp.clip(jax.lax.stop_gradient(guess), lo, hi)
-    w, _, _ = lockstep_while(step, (w0, lo, hi), (args_sg, base_sg, h_sg), iterations)
+    w, _, _, _ = lockstep_while(step, (w0, lo, hi, jnp.zeros(w0.shape, bool)),
+                                (args_sg, base_sg, h_sg), iterations)
     w = checkpoint_name(jax.lax.stop_gradient(w), SOLVED)
     # One differentiable Newton step from the solution: exact first derivatives (implicit
     # function theorem), since the residual vanishes there.
