@@ -244,13 +244,21 @@ def _finish(params, terrain, qbd, pos, jac, curv) -> Kinematics:
     return with_rates(params, kin, qbd)
 
 
+@jax.custom_jvp
 def _velocities(jac, qbd):
     """(10,) point velocities jac @ qbd, with the Jacobian's structure used as in
-    `mass_matrix` (unit rows for the chassis CoM, no psi entry in the wheel and strut rows)."""
+    `mass_matrix` (unit rows for the chassis CoM, no psi entry in the wheel and strut rows).
+    Its tangent is written as dense sums over the (10, 4) Jacobian instead (`_dense_jvp`)."""
     J, (v_X, v_Z, v_th, v_psi) = entries(jac), unstack(qbd)
     arm = v_th + v_psi
     rows = [J[r][0] * v_X + J[r][1] * v_Z + J[r][2] * v_th for r in range(4, 10)]
     return jnp.stack([v_X, v_Z, v_X + J[2][2] * arm, v_Z + J[3][2] * arm] + rows)
+
+
+@_velocities.defjvp
+def _velocities_jvp(primals, tangents):
+    (jac, qbd), (t_jac, t_qbd) = primals, tangents
+    return _velocities(jac, qbd), jnp.sum(t_jac * qbd + jac * t_qbd, axis=-1)
 
 
 def _kappa(curv, l, qbd, ld, Wd_x):
@@ -406,9 +414,22 @@ def bias_forces(params: Params, kin: Kinematics):
     """(4,) Coriolis/centripetal terms plus gravity: sum_k m_k J_k^T (kappa_k + g e_z), with
     the Jacobians' structure used as in `mass_matrix`."""
     m0, ma, mw, g = params.m0, params.m_arm, params.m_w, params.g
-    J = entries(kin.jac)
+    zero = jnp.zeros_like(m0)
+    masses = jnp.stack([m0, m0, ma, ma, mw, mw, mw, mw, zero, zero])
+    return _bias(masses, g, kin.kappa, kin.jac)
+
+
+_UP = (0.0, 1.0, 0.0, 1.0, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0)  # the z rows of the points
+
+
+@jax.custom_jvp
+def _bias(masses, g, kappa, jac):
+    """`bias_forces` from the points' masses (10,) (0 for the strut rows), written from the
+    Jacobian's structure; its tangent as dense sums over the (10, 4) Jacobian."""
+    m0, ma, mw = masses[0], masses[2], masses[4]
+    J = entries(jac)
     s, c = J[2][2], J[3][2]
-    k = unstack(kin.kappa)
+    k = unstack(kappa)
     acc_arm_x, acc_arm_z = k[2], k[3] + g
     acc = [k[4], k[5] + g, k[6], k[7] + g]  # wheel centres: x, z of front, then rear
     w = [sum(acc[r] * J[4 + r][i] for r in range(4)) for i in range(3)]
@@ -417,6 +438,16 @@ def bias_forces(params: Params, kin: Kinematics):
                       m0 * (k[1] + g) + ma * acc_arm_z + mw * w[1],
                       arm_pitch + mw * w[2],
                       arm_pitch])
+
+
+@_bias.defjvp
+def _bias_jvp(primals, tangents):
+    (masses, g, kappa, jac), (t_m, t_g, t_kappa, t_jac) = primals, tangents
+    up = jnp.asarray(_UP, kappa.dtype)
+    acc = kappa + g * up
+    t_acc = masses * (t_kappa + t_g * up) + t_m * acc
+    tangent = jnp.sum(t_acc[:, None] * jac + (masses * acc)[:, None] * t_jac, axis=0)
+    return _bias(masses, g, kappa, jac), tangent
 
 
 def strut_forces(kin: Kinematics):

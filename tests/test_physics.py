@@ -131,6 +131,46 @@ def test_structured_mass_matrix_and_bias_equal_the_dense_sums():
         assert float(jnp.min(jnp.abs(b_dense[:3]))) > 1e-3  # the rows are exercised
 
 
+def test_dense_tangents_of_velocities_and_bias_equal_autodiff_of_the_structured_forms():
+    """model._velocities and model._bias are written from the Jacobian's structure, their
+    tangents (custom_jvp) as dense sums over the (10, 4) Jacobian, which reverse mode
+    transposes into a few fused loops. On the Jacobians the kinematics produce (structural
+    zeros and the arm's repeated entry included) the two must be the same linear map:
+    compared with forward and reverse mode through the undecorated structured forms."""
+    q, qd = _random_configurations(6, seed=11)
+    q = q.at[:, 0].set(jnp.linspace(0.4, 3.3, 6))  # wheels on the sine's slopes
+    p = rover_jax.paper_params(m_w=7.0, m_arm=9.0)
+    rng = np.random.default_rng(3)
+
+    def outputs(vel_fn, bias_fn):
+        def f(q, qd, m, g):  # m = (m0, m_arm, m_w), spread over the points as bias_forces does
+            kin = model.kinematics(p, REF, SINE, q, qd)
+            zero = jnp.zeros_like(g)
+            masses = jnp.stack([m[0], m[0], m[1], m[1], m[2], m[2], m[2], m[2], zero, zero])
+            return vel_fn(kin.jac, qd[:4] * 1.3), bias_fn(masses, g, kin.kappa, kin.jac)
+        return f
+
+    custom = outputs(model._velocities, model._bias)
+    plain = outputs(model._velocities.fun, model._bias.fun)
+    m = jnp.stack([p.m0, p.m_arm, p.m_w])
+    for i in range(q.shape[0]):
+        primals = (q[i], qd[i], m, p.g)
+        tangents = (jnp.asarray(rng.normal(size=6)), jnp.asarray(rng.normal(size=6)),
+                    jnp.asarray(rng.normal(size=3)), jnp.asarray(0.7))
+        (v, b), (tv, tb) = jax.jvp(custom, primals, tangents)
+        (v0, b0), (tv0, tb0) = jax.jvp(plain, primals, tangents)
+        for x, y in ((v, v0), (b, b0), (tv, tv0), (tb, tb0)):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-12,
+                                       atol=1e-12 * float(jnp.max(jnp.abs(y))))
+        assert float(jnp.min(jnp.abs(tb0[:3]))) > 1e-3  # the tangents are exercised
+        loss = lambda fn: lambda *a: sum(jnp.sum(jnp.sin(o)) for o in fn(*a))
+        g_custom = jax.grad(loss(custom), argnums=(0, 1, 2, 3))(*primals)
+        g_plain = jax.grad(loss(plain), argnums=(0, 1, 2, 3))(*primals)
+        for x, y in zip(g_custom, g_plain):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-12,
+                                       atol=1e-12 * float(jnp.max(jnp.abs(y))))
+
+
 @jax.jit
 def _kinematics_both(q, qd):
     hand = model.kinematics(P, REF, SINE, q, qd)
