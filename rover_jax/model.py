@@ -473,27 +473,31 @@ def generalized_forces(params: Params, kin: Kinematics, traction, torques, tau_a
 
 
 def cholesky4(M):
-    """Unrolled Cholesky factor (nested lists of scalars) of a symmetric positive definite
-    4x4 matrix: far cheaper than a batched LAPACK call for such tiny matrices."""
+    """Unrolled Cholesky factor L (nested lists of scalars) of a symmetric positive definite
+    4x4 matrix, far cheaper than a batched LAPACK call for such tiny matrices, with the
+    reciprocals 1 / L_ii in place of its diagonal: the substitutions then multiply. XLA's
+    CPU backend does not copy a division into each of its consumers' fused loops, so every
+    division was a loop of its own."""
     n = 4
     M = entries(M)
     Lm = [[None] * n for _ in range(n)]
     for i in range(n):
         for j in range(i + 1):
             s = M[i][j] - sum(Lm[i][k] * Lm[j][k] for k in range(j))
-            Lm[i][j] = jnp.sqrt(s) if i == j else s / Lm[j][j]
+            Lm[i][j] = 1.0 / jnp.sqrt(s) if i == j else s * Lm[j][j]
     return Lm
 
 
 def cho_solve4(Lm, b):
+    """M^-1 b from `cholesky4(M)` (forward and back substitution)."""
     n = 4
     b = unstack(b)
     y = []
     for i in range(n):
-        y.append((b[i] - sum(Lm[i][k] * y[k] for k in range(i))) / Lm[i][i])
+        y.append((b[i] - sum(Lm[i][k] * y[k] for k in range(i))) * Lm[i][i])
     x = [None] * n
     for i in reversed(range(n)):
-        x[i] = (y[i] - sum(Lm[k][i] * x[k] for k in range(i + 1, n))) / Lm[i][i]
+        x[i] = (y[i] - sum(Lm[k][i] * x[k] for k in range(i + 1, n))) * Lm[i][i]
     return jnp.stack(x)
 
 

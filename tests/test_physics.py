@@ -420,11 +420,12 @@ def test_spd_solve_and_its_derivative_equal_lapack():
     np.testing.assert_allclose(gb, gb_ref, rtol=1e-11)
     np.testing.assert_allclose(gM, gM_ref, rtol=1e-11, atol=1e-14)
     # The factor is not differentiated: the linearised solve is one solve with the factor
-    # and a product with M' (8 divisions), far less than through the factorisation.
+    # (its diagonal stored as reciprocals: no division) and a product with M', far less
+    # arithmetic than through the factorisation.
     def arithmetic(f):
         lin = jax.linearize(f, M, b)[1]
         names = [e.primitive.name for e in jax.make_jaxpr(lin)(M, b).jaxpr.eqns]
         return names.count("div"), names.count("mul")
     through_factor = arithmetic(lambda M, b: model.cho_solve4(model.cholesky4(M), b))
     divs, muls = arithmetic(ours)
-    assert divs == 8 and 2 * (divs + muls) < sum(through_factor), ((divs, muls), through_factor)
+    assert divs == 0 and 2 * (divs + muls) < sum(through_factor), ((divs, muls), through_factor)
