@@ -27,8 +27,8 @@ def lockstep_while(step, state, consts, iterations: int):
     over every lane per iteration, and the step applied to all of them. `lax.while_loop`
     batched by vmap instead carries a per-lane predicate and iteration count and selects
     between the old and new value of every carried array in every iteration: in the planar
-    spin solve those selects, counters and copies were 9 of the 36 fused loops an iteration
-    ran. Gradients: none pass through the loop (callers run it on stop-gradient inputs and
+    spin solves at batch 512 those selects, counters and copies were 17 of the 259 fused loops
+    a step ran there. Gradients: none pass through the loop (callers run it on stop-gradient inputs and
     take one differentiable step from its result)."""
 
     def plain(state, consts):

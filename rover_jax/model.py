@@ -248,7 +248,10 @@ def _finish(params, terrain, qbd, pos, jac, curv) -> Kinematics:
 def _velocities(jac, qbd):
     """(10,) point velocities jac @ qbd, with the Jacobian's structure used as in
     `mass_matrix` (unit rows for the chassis CoM, no psi entry in the wheel and strut rows).
-    Its tangent is written as dense sums over the (10, 4) Jacobian instead (`_dense_jvp`)."""
+    Its tangent (`_velocities_jvp`) is written as dense sums over the (10, 4) Jacobian, which
+    reverse mode transposes into a few fused loops; the two agree on the Jacobians that
+    `chassis_kinematics` builds, whose structural entries are constants and whose arm row
+    repeats one entry (checked in `tests/test_physics.py`)."""
     J, (v_X, v_Z, v_th, v_psi) = entries(jac), unstack(qbd)
     arm = v_th + v_psi
     rows = [J[r][0] * v_X + J[r][1] * v_Z + J[r][2] * v_th for r in range(4, 10)]
@@ -425,7 +428,8 @@ _UP = (0.0, 1.0, 0.0, 1.0, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0)  # the z rows of the po
 @jax.custom_jvp
 def _bias(masses, g, kappa, jac):
     """`bias_forces` from the points' masses (10,) (0 for the strut rows), written from the
-    Jacobian's structure; its tangent as dense sums over the (10, 4) Jacobian."""
+    Jacobian's structure; its tangent as dense sums over the (10, 4) Jacobian (see
+    `_velocities`; the masses must repeat as `bias_forces` spreads them)."""
     m0, ma, mw = masses[0], masses[2], masses[4]
     J = entries(jac)
     s, c = J[2][2], J[3][2]
