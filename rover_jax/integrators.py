@@ -17,8 +17,9 @@ are the previous step's last: first same as last, `imex_step_from`), four scalar
 wheel (two coupling sweeps in each implicit stage).
 
 Gradients of the implicit solve use the implicit function theorem rather than the Newton
-loop: the loop runs on stop-gradient inputs and one differentiable Newton step from its
-converged value carries the exact first derivative, so reverse mode stores nothing of it.
+loop (`solve_spin`'s custom JVP): the loop's result is the solution, and its derivative is
+-(dr/dp) / (dr/dw) of the residual r there, so neither mode differentiates the loop, reverse
+mode stores nothing of it, and a forward pass evaluates no tyre beyond the loop's own.
 """
 
 from __future__ import annotations
@@ -37,9 +38,16 @@ from .tyre import longitudinal_force
 
 _GAMMA = 1.0 - 2.0**-0.5
 _DELTA = 1.0 - 1.0 / (2.0 * _GAMMA)
-NEWTON_ITERATIONS = 12
+# Iteration budgets of the spin Newton loops (first sweep, later sweeps). A loop stops once
+# every wheel has converged: in the bench's open loop (1 ms, float32) the first sweep takes
+# two iterations and a later one one. The caps bind only far from equilibrium: from rest at
+# dt = 2 ms under the `--excite` torques, later sweeps capped at 4 iterations (and one Newton
+# step after the loop, as the solve once took) left 4.5% of their solves unconverged, and the
+# first 10 ms interval's front traction came out -813 N against 139 N with 60 iterations;
+# capped at 6, one solve in 4000 stays unconverged and the traction is 139 N.
+NEWTON_ITERATIONS = 13
 _COUPLING_SWEEPS = 2
-_SWEEP_ITERATIONS = 4
+_SWEEP_ITERATIONS = 6
 # Stages 2-3 are traced once (a scan) but unrolled when lowered: XLA on CPU then fuses across
 # them instead of copying the loop carry (the Kinematics pytree) every iteration. Measured on
 # the 2-core machine: a batch-4096 float32 open-loop rollout ran 1.7x faster, and the
@@ -84,17 +92,11 @@ def solve_spin(params, kin, law, command, base, h, guess, classic=False,
     not), so the residual is increasing and bracketed by the extreme tractions +-mu F_z.
     """
     g, g_of_force, args = _spin_rate_fn(params, kin, law, command, classic)
-    args_sg = jax.lax.stop_gradient(args)
-    base_sg, h_sg = jax.lax.stop_gradient(base), jax.lax.stop_gradient(h)
-    F_lim = args_sg[1] * args_sg[2]
-    lo = base_sg + h_sg * g_of_force(F_lim, args_sg)
-    hi = base_sg + h_sg * g_of_force(-F_lim, args_sg)
-    ones = jnp.ones_like(base_sg)
 
     def residual(w, a, b, hh):
         return w - b - hh * g(w, a)
 
-    tol = _newton_tolerance(base_sg.dtype)
+    tol = _newton_tolerance(base.dtype)
 
     def step(state, consts):
         # A wheel whose iteration has converged keeps its value (`frozen`), so under vmap,
@@ -111,14 +113,34 @@ def solve_spin(params, kin, law, command, base, h, guess, classic=False,
         frozen_new = frozen | (inside & (jnp.abs(w_new - w) <= tol * (1.0 + jnp.abs(w))))
         return (jnp.where(frozen, w, w_new), lo, hi, frozen_new), frozen_new
 
-    w0 = jnp.clip(jax.lax.stop_gradient(guess), lo, hi)
-    w, _, _, _ = lockstep_while(step, (w0, lo, hi, jnp.zeros(w0.shape, bool)),
-                                (args_sg, base_sg, h_sg), iterations)
-    w = checkpoint_name(jax.lax.stop_gradient(w), SOLVED)
-    # One differentiable Newton step from the solution: exact first derivatives (implicit
-    # function theorem), since the residual vanishes there.
-    r, dr = jax.jvp(lambda x: residual(x, args, base, h), (w,), (ones,))
-    return w - r / jax.lax.stop_gradient(dr)
+    @jax.custom_jvp
+    def solved(a, b, hh, w_guess):
+        # A wheel freezes on the Newton step that moved it by at most tol: its error is then
+        # of order tol^2 (quadratic convergence), below the dtype's rounding.
+        F_lim = a[1] * a[2]
+        lo = b + hh * g_of_force(F_lim, a)
+        hi = b + hh * g_of_force(-F_lim, a)
+        w0 = jnp.clip(w_guess, lo, hi)
+        w, _, _, _ = lockstep_while(step, (w0, lo, hi, jnp.zeros(w0.shape, bool)),
+                                    (a, b, hh), iterations)
+        return w
+
+    @solved.defjvp
+    def _solved_jvp(primals, tangents):
+        # Implicit function theorem at the solution: r(w(p), p) = 0, so
+        # w' = -(dr/dp p') / (dr/dw). Nothing of the loop is differentiated, and a forward
+        # pass that is not differentiated evaluates no tyre beyond the loop's own.
+        a, b, hh, w_guess = primals
+        t_a, t_b, t_h, _ = tangents
+        # Named for the rollout's checkpoint policy: reverse mode keeps the solution instead
+        # of running the loop again when it recomputes an interval.
+        w = checkpoint_name(solved(a, b, hh, w_guess), SOLVED)
+        _, dr_dw = jax.jvp(lambda x: residual(x, a, b, hh), (w,), (jnp.ones_like(w),))
+        _, dr_dp = jax.jvp(lambda a_, b_, h_: residual(w, a_, b_, h_), (a, b, hh),
+                           (t_a, t_b, t_h))
+        return w, -dr_dp / dr_dw
+
+    return solved(args, base, h, guess)
 
 
 def _forces(params, kin, law, command, omega, classic):
