@@ -56,3 +56,18 @@ with open(f"{_SPEC}.{os.getpid()}", "w", encoding="utf-8") as _fh:
 os.replace(f"{_SPEC}.{os.getpid()}", _SPEC)
 os.environ["JUPYTER_PATH"] = os.pathsep.join(
     [_KERNELS] + [p for p in os.environ.get("JUPYTER_PATH", "").split(os.pathsep) if p])
+
+# Files whose tests take longest (measured: a cold-cache run of the whole suite, 2 workers,
+# seconds summed over each file's tests), run first. `--dist loadfile` hands whole files to
+# the workers in collection order, so the run ends on short files instead of one worker
+# finishing a two-minute notebook while the other waits. A file missing from the list
+# keeps its place after them.
+_LONGEST_FIRST = ("test_notebook_02.py", "test_identify.py", "test_gradients.py",
+                  "test_integrators.py", "test_tune.py", "test_four_wheel.py",
+                  "test_batching.py", "test_controller.py", "test_identify_baseline.py",
+                  "test_tune_four_wheel.py", "test_controller4.py", "test_physics.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: order within a file kept
