@@ -52,8 +52,10 @@ TERRAIN = "sine:0.02,2.0"
 V0 = 0.5
 # Timings are the fastest of several calls: on the 2-core machine a call's wall time moves by
 # up to 2x with the host's load from one call to the next (a batch-64 closed-loop forward
-# pass took 12 to 26 ms in one sequence of 15 calls), so one or three calls are not enough.
-THROUGHPUT_REPEATS = 3
+# pass took 12 to 26 ms in one sequence of 15 calls; twelve calls of one compiled batch-4096
+# open-loop rollout of 500 steps ran at 1.24e6 to 2.03e6 rover-steps/s), so the throughputs
+# are the fastest of five calls after a warm-up call.
+THROUGHPUT_REPEATS = 5
 GRAD_ROUNDS = 10
 
 
