@@ -78,9 +78,10 @@ def _spin_rate_fn(params, kin, law, command, classic):
 
 def _newton_tolerance(dtype):
     """Relative step [1] below which the spin Newton loop stops: eps^(2/3) of the dtype
-    (4e-11 in float64, 2e-5 in float32). The differentiable Newton step that follows squares
-    the error once more, and a loop that stops early saves most of its budget: from the
-    previous stage's spin rate Newton typically needs two or three iterations."""
+    (4e-11 in float64, 2e-5 in float32). The step that moved a wheel by less than that leaves
+    an error of its square (quadratic convergence), below the dtype's rounding, and a loop
+    that stops early saves most of its budget: from the previous stage's spin rate Newton
+    typically needs one to three iterations."""
     return float(jnp.finfo(dtype).eps) ** (2.0 / 3.0)
 
 
