@@ -1,8 +1,9 @@
 """Safeguarded scalar Newton with implicit-function-theorem gradients (elementwise).
 
-The planar integrator's `solve_spin` specialised this to its wheels; the four-wheel model
-needs the same solve with combined slip, so the generic part lives here (a later tidy-up
-can express `solve_spin` through it; integrators.py is left as it is).
+The four-wheel model's spin solves use `safeguarded_newton` (combined slip); the planar
+integrator's `integrators.solve_spin` is its own variant of the same solve: a lockstep loop
+under vmap (`lockstep_while`) and its derivative as a custom JVP at the solution, where
+`safeguarded_newton` still takes one differentiable Newton step after a batched while loop.
 """
 
 from __future__ import annotations
@@ -28,8 +29,9 @@ def lockstep_while(step, state, consts, iterations: int):
     batched by vmap instead carries a per-lane predicate and iteration count and selects
     between the old and new value of every carried array in every iteration: in the planar
     spin solves at batch 512 those selects, counters and copies were 17 of the 259 fused loops
-    a step ran there. Gradients: none pass through the loop (callers run it on stop-gradient inputs and
-    take one differentiable step from its result)."""
+    a step ran there. Gradients: none pass through the loop (callers give it no tangents:
+    `integrators.solve_spin` runs it inside a custom JVP, `safeguarded_newton` below on
+    stop-gradient inputs)."""
 
     def plain(state, consts):
         def body(carry):
