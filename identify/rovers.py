@@ -34,7 +34,8 @@ from rover_jax.four_wheel.model import FourWheelState
 from rover_jax.logs import PLANAR_INPUTS, PLANAR_OUTPUTS
 from rover_jax.model import State
 from rover_jax.params import ParameterError
-from rover_jax.rollout import PLANAR as PLANAR_ROVER
+# Stages 2-3 of the IMEX step as a loop: the Jacobian compiles and runs faster so.
+from rover_jax.rollout import PLANAR_ROLLED as PLANAR_ROVER
 from rover_jax.rollout import Rover
 
 

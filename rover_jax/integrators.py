@@ -25,6 +25,7 @@ mode stores nothing of it, and a forward pass evaluates no tyre beyond the loop'
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Callable
 
 import jax
@@ -50,11 +51,14 @@ _COUPLING_SWEEPS = 2
 _SWEEP_ITERATIONS = 6
 # Stages 2-3 are traced once (a scan) but unrolled when lowered: XLA on CPU then fuses across
 # them instead of copying the loop carry (the Kinematics pytree) every iteration. Measured on
-# the 2-core machine: a batch-4096 float32 open-loop rollout ran 1.7x faster, and the
-# identification Jacobian (16 tangents) compiled in 55 s instead of 236 s and ran 4.7x
-# faster than with rolled loops. The coupling sweeps after the first are a Python loop
-# (one with the default two sweeps): a loop primitive of one iteration only adds a level
-# of nesting for every transformation to walk.
+# the 2-core machine: a batch-4096 float32 open-loop rollout ran 1.7x faster (1.24x in
+# session 23), and a reverse-mode gradient (batch 8, 50 steps, float64) 1.44x faster.
+# Forward-mode Jacobians are the exception: the identification's (16 tangents over the
+# segments of a 6 s log, float64) compiled in 6.5 s against 8.6 s and ran in 0.385 s against
+# 0.413 s with the stages as a loop, so identification uses `ROLLED_STAGES` (an earlier
+# version of the step had it the other way round: 55 s against 236 s). The coupling sweeps
+# after the first are a Python loop (one with the default two sweeps): a loop primitive of
+# one iteration only adds a level of nesting for every transformation to walk.
 _UNROLL_STAGES = 2
 
 
@@ -235,9 +239,10 @@ def imex_step(params, ref, terrain, law, command, state: State, dt, classic: boo
 
 
 def imex_step_from(params, ref, terrain, law, command, state: State, start: StepStart, dt,
-                   classic: bool = False):
+                   classic: bool = False, unroll: int = _UNROLL_STAGES):
     """One ARS(2,2,2) step of length dt with the command held, from the state's `StepStart`.
-    Returns (new state, its StepStart).
+    Returns (new state, its StepStart). unroll: 2 lowers stages 2-3 unrolled, 1 as a loop
+    (see `_UNROLL_STAGES`).
 
     Partition: explicit = positions, and the chassis acceleration from struts, gravity,
     Coriolis terms and the arm motor; implicit = the wheel spin rates and everything that
@@ -292,10 +297,14 @@ def imex_step_from(params, ref, terrain, law, command, state: State, start: Step
         dq_i = jnp.concatenate([qbd_i, w_i])
         return (dq_i, a_i, r_i, g_i, w_i, StepStart(kin_i, Mf_i)), q_i
 
-    zero4 = jnp.zeros_like(qbd_n)
-    # r_prev enters stage 2 only as its sweeps' first guess: its coefficient c3 there is 0.
-    init = (jnp.zeros_like(qd), zero4, r1, jnp.zeros_like(w_n), w_n, start)
-    (dq3, _, _, _, _, start3), qs = jax.lax.scan(stage, init, coeffs, unroll=_UNROLL_STAGES)
+    # Stage 2 multiplies the previous implicit stage's terms by zero (c2 = c3 = 0 in its row),
+    # and r_prev enters it only as its sweeps' first guess, so any finite values do there:
+    # stage 1's. Unlike zeros, they carry the tangents and batch axes that stage 3's values
+    # have, so jvp and vmap transform the stage once instead of again after finding that the
+    # carry's outputs differ from its inputs (the identification Jacobian traced in 3.3 s
+    # against 4.0 s).
+    init = (dq1, a1, r1, w_n, w_n, start)
+    (dq3, _, _, _, _, start3), qs = jax.lax.scan(stage, init, coeffs, unroll=unroll)
     # Stage 3 is the new state (both tableaus are stiffly accurate).
     return State(model.unstack(qs)[1], dq3), start3
 
@@ -327,4 +336,8 @@ SCHEMES: dict[str, Callable] = {"imex": imex_step, "rk4": rk4_step}
 # (start(params, ref, terrain, state), step_from(params, ref, terrain, law, command, state,
 # start, dt, classic) -> (state, start)).
 FIRST_SAME_AS_LAST: dict[str, tuple] = {"imex": (imex_start, imex_step_from)}
+# The same with stages 2-3 lowered as a loop: faster to compile and to run under forward-mode
+# Jacobians (`_UNROLL_STAGES`; `rollout.PLANAR_ROLLED`, which identification uses).
+ROLLED_STAGES: dict[str, tuple] = {"imex": (imex_start, functools.partial(imex_step_from,
+                                                                           unroll=1))}
 ORDER = {"imex": 2, "rk4": 4}

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 from . import model
 from ._newton import SOLVED
 from .actuators import OpenLoop
-from .integrators import FIRST_SAME_AS_LAST, SCHEMES
+from .integrators import FIRST_SAME_AS_LAST, ROLLED_STAGES, SCHEMES
 from .logs import PLANAR_INPUTS, PLANAR_OUTPUTS
 from .model import State, StaticRef
 from .params import Params
@@ -233,3 +233,7 @@ PLANAR = Rover(name="planar", step=SCHEMES.__getitem__, reference=static_equilib
                measurements=measurements, initial_state=initial_state, default_law=OpenLoop,
                inputs=PLANAR_INPUTS, outputs=PLANAR_OUTPUTS,
                first_same_as_last=FIRST_SAME_AS_LAST.get)
+# The planar rover with the IMEX step's stages 2-3 lowered as a loop: the same numbers, faster
+# to compile and to run under the identification's forward-mode Jacobians
+# (`integrators._UNROLL_STAGES`).
+PLANAR_ROLLED = dataclasses.replace(PLANAR, first_same_as_last=ROLLED_STAGES.get)
