@@ -200,8 +200,43 @@ def rollout(params: Params, terrain: Terrain, state0: State, inputs: Inputs, *,
     if record_every > 1:
         xs = jax.tree_util.tree_map(
             lambda a: a.reshape((K // record_every, record_every) + a.shape[1:]), xs)
-    (state, _, pstate), records = jax.lax.scan(group, (state0, start0, policy_state), xs)
+    carry0 = _as_dependent_as_the_loop((state0, start0, policy_state),
+                                       (params, ref, terrain, law, xs, state0, start0,
+                                        policy_state))
+    (state, _, pstate), records = jax.lax.scan(group, carry0, xs)
     return state, pstate, records
+
+
+def _as_dependent_as_the_loop(carry, sources):
+    """carry, with every floating leaf made to depend (formally) on every floating leaf of
+    `sources`, by a select whose predicate is a constant false: the values are carry's, and
+    XLA removes the selects.
+
+    A loop's carry that starts unbatched (one initial state for a batch of trajectories) or
+    without a tangent (a state that does not depend on the gains being differentiated) comes
+    out of one interval batched and with a tangent. vmap and jvp then transform the loop body
+    again, once for each carry component that changed, until the carry's inputs and outputs
+    agree: the closed-loop gradient of the bench traced its interval five times under vmap
+    and five under jvp. Started as dependent as the body will make it, the carry is
+    transformed once (the tuner's per-rollout gradient traced in 5.5 s against 8.7 s).
+    Values and derivatives are unchanged: the selects pass the carry's value and tangent
+    through. What it can cost: a carry leaf that the loop would have left unbatched, or
+    without a tangent, is batched or carries a zero tangent (a jvp in C_y alone, which the
+    planar model ignores, now rolls out zeros instead of skipping them)."""
+    floating = lambda a: jnp.issubdtype(jnp.result_type(a), jnp.inexact)
+    leaves = [a for a in jax.tree_util.tree_leaves(sources) if floating(a) and jnp.size(a)]
+    if not leaves:
+        return carry
+    tie = sum(jnp.ravel(a)[0].real.astype(jnp.float64 if jax.config.jax_enable_x64
+                                           else jnp.float32) for a in leaves)
+
+    def tied(c):
+        if not floating(c):
+            return c
+        never = jnp.zeros(jnp.shape(c), bool)
+        return jax.lax.select(never, jnp.broadcast_to(tie.astype(c.dtype), jnp.shape(c)), c)
+
+    return jax.tree_util.tree_map(tied, carry)
 
 
 def _uses_start(fn) -> bool:
