@@ -268,7 +268,8 @@ PLANAR = Rover(name="planar", step=SCHEMES.__getitem__, reference=static_equilib
                measurements=measurements, initial_state=initial_state, default_law=OpenLoop,
                inputs=PLANAR_INPUTS, outputs=PLANAR_OUTPUTS,
                first_same_as_last=FIRST_SAME_AS_LAST.get)
-# The planar rover with the IMEX step's stages 2-3 lowered as a loop: the same numbers, faster
-# to compile and to run under the identification's forward-mode Jacobians
+# The planar rover with the IMEX step's stages 2-3 lowered as a loop: the same numbers to
+# rounding (XLA fuses the loop otherwise; 1e-13 relative over 300 steps in float64), faster to
+# compile and to run under the identification's forward-mode Jacobians
 # (`integrators._UNROLL_STAGES`).
 PLANAR_ROLLED = dataclasses.replace(PLANAR, first_same_as_last=ROLLED_STAGES.get)
