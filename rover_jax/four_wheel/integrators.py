@@ -161,7 +161,10 @@ def imex_step(p, ref, terrain, law, command, state: FourWheelState, dt, classic:
         accd_i = model.acc_rate(p, FourWheelState(q_i, x_i, acc_i), imp_i[:3], load_transfer)
         return (x_i, accd_i, imp_i), (q_i, x_i, acc_i)
 
-    init = (jnp.zeros_like(qd), jnp.zeros_like(acc), imp1)
+    # Stage 2 multiplies the previous stage's rates by zero (c1 = 0 in its row), so any finite
+    # values do there: stage 1's, which carry the tangents and batch axes that stage 3's have,
+    # so jvp and vmap transform the stage once (as the planar step).
+    init = (qd, accd1, imp1)
     _, (qs, xs, accs) = jax.lax.scan(stage, init, coeffs)
     return FourWheelState(q=qs[1], qd=xs[1], acc=accs[1])
 
