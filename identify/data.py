@@ -38,6 +38,8 @@ class Segments:
     log_index: np.ndarray  # (S,)
     next_segment: np.ndarray  # (S,) index of the following segment of the same log, or -1
     state_guess: np.ndarray  # (S, N) first guess of every segment's initial state
+    # (K, S, N) candidate guesses (the first is state_guess), see identify/segment_states.py
+    state_candidates: np.ndarray
     channels: tuple[str, ...]
     terrains: list
     n_samples: int  # real (unpadded) measurement samples counted, all channels
@@ -76,7 +78,7 @@ def build_segments(logs: list[Log], terrains: list, segment_seconds: float, para
         K = n - 1
         n_seg = max(1, math.ceil(K / L))
         starts = np.arange(n_seg) * L
-        guess = rover.guess_states(lg, starts, params)
+        guess = np.asarray(rover.guess_states(lg, starts, params))
         u_all = np.stack([lg.columns[c] if c in lg.columns else np.full(n, np.nan)
                           for c in rover.inputs], axis=1)
         y_all = np.stack([lg.columns[c] if c in lg.columns else np.zeros(n) for c in channels], 1)
@@ -109,13 +111,18 @@ def build_segments(logs: list[Log], terrains: list, segment_seconds: float, para
             rows["ti"].append(li)
             rows["li"].append(li)
             rows["nxt"].append(base + j + 1 if j + 1 < n_seg else -1)
-            rows["guess"].append(guess[j])
+            rows["guess"].append(guess[:, j])
+    # Logs may bring different numbers of candidates: pad with each segment's first.
+    K = max(g.shape[0] for g in rows["guess"])
+    candidates = np.stack([np.concatenate([g, np.repeat(g[:1], K - g.shape[0], 0)])
+                           for g in rows["guess"]], axis=1)  # (K, S, N)
     return Segments(
         t=np.array(rows["t"]), dt=np.array(rows["dt"]), u=np.array(rows["u"]),
         u_sample=np.array(rows["us"]), y=np.array(rows["y"]), mask=np.array(rows["mask"]),
         terrain_index=np.array(rows["ti"]),
         log_index=np.array(rows["li"]), next_segment=np.array(rows["nxt"]),
-        state_guess=np.array(rows["guess"]), channels=channels, terrains=terrains,
+        state_guess=candidates[0], state_candidates=candidates, channels=channels,
+        terrains=terrains,
         n_samples=n_samples, rover=rover)
 
 

@@ -4,17 +4,21 @@ Written once for every rover: what differs between the planar and the four-wheel
 (model, parameter names, segment state, initial-state guesses, continuity scales, input and
 measured columns, default --fit) is the rover's description in identify/rovers.py.
 
-1. Cut every log into multiple-shooting segments whose initial states are unknowns too,
-   first guessed from the measurements (so a poor parameter guess cannot make a long
-   rollout diverge: each segment lasts a couple of seconds).
-2. Weight each channel by its noise level: given in the log metadata (`noise_std`), or
-   estimated from the residuals (fit with a rough level, set the level to the residual RMS
-   per channel, fit again from there).
-3. Minimise with Levenberg-Marquardt on the autodiff Jacobian (default) or Adam + L-BFGS.
+1. Cut every log into multiple-shooting segments whose initial states are unknowns too
+   (so a poor parameter guess cannot make a long rollout diverge), guessed from the
+   measurements (several candidates per segment) and then fitted to each segment's own
+   samples with the parameters held (identify/segment_states.py).
+2. Weight each channel by its noise level: given in the log metadata (`noise_std`), or read
+   off the samples first and replaced by the residual RMS per channel for a last pass.
+3. Minimise with Levenberg-Marquardt on the autodiff Jacobian (default) or Adam + L-BFGS:
+   robust continuation stages on the continuity weight, restarts of segments left far from
+   their samples, then plain least squares, the parameters within a factor of their start.
 4. Hold out the last part of each log (`holdout`): after the fit, only the held-out
    segments' states are fitted with the parameters fixed, and their RMS is the
    validation error.
-5. Gauss-Newton covariance, intervals and identifiability at the optimum.
+5. Gauss-Newton covariance (a sandwich widened for residuals correlated in time),
+   intervals and identifiability at the optimum, and a verdict on whether the model
+   explains the data (identify/verdict.py).
 """
 
 from __future__ import annotations
@@ -32,15 +36,23 @@ from rover_jax.params import ParameterError
 from . import rovers as rovers_mod
 from .data import build_segments, check_logs, terrain_for_log
 from .jacobian import gram, restrict, rmatvec, scale_rows
-from .problem import Problem, StatesOnly
+from .problem import Problem
 from .rovers import RoverID
+from .segment_states import best_candidates, fit_segment_states, segment_rms
+from .signals import autocorrelation, difference_noise, integrated_autocorrelation_time
 from .solvers import column_floor, levenberg_marquardt, optax_then_lbfgs
 from .uncertainty import Uncertainty, gauss_newton_uncertainty
+from .verdict import Verdict, judge
 
 DEFAULT_FIT = rovers_mod.PLANAR.default_fit  # the four-wheel rover's: rovers.FOUR_WHEEL
-# Rough noise level, as a fraction of a channel's spread, for the first pass when the log
-# does not say; the second pass replaces it by the residual RMS.
-_ROUGH_NOISE_FRACTION = 0.02
+# Fitted parameters stay within this factor of their start values.
+_BOUND_FACTOR = 50.0
+# Levenberg-Marquardt iterations of the states-only fits: every segment at the start, the
+# held-out segments for validation.
+_STATE_ITERATIONS = 15
+_VALIDATION_ITERATIONS = 15
+# Longest lag [samples] of the residual autocorrelation behind the intervals' widening.
+_MAX_LAG = 50
 # (continuity weight, iteration budget) of the continuation stages before the final one.
 # Budgets of 4, 4 and 8 reached the same optimum (cost equal to 1e-8) as 6, 6 and 10 with 21-25
 # Jacobian evaluations in all instead of 26-28, on the example log and two synthetic ones (the
@@ -53,7 +65,7 @@ _CONTINUATION = ((0.01, 4), (0.1, 4), (1.0, 8))
 # parameters like a few outliers, not like hundreds of 10-sigma residuals.
 _HUBER_K = 3.0
 # After the robust stages, a training segment whose data RMS [noise std] is still above this
-# is restarted from its measured first guess with the parameters held (a states-only fit);
+# is restarted from its candidate guesses with the parameters held (a states-only fit);
 # the restart is kept where it fits that segment better. Then the plain least-squares fit
 # (whose Gauss-Newton covariance is the reported uncertainty) runs from there.
 _RESTART_RMS = 2.0
@@ -85,11 +97,23 @@ class FitResult:
     method: str
     # (segment, data RMS before, after) [noise std] of every segment restarted from its guess
     restarted: list = dataclasses.field(default_factory=list)
+    verdict: Verdict | None = None
+    sample_noise: dict = dataclasses.field(default_factory=dict)  # noise read off the samples
+    tau: dict = dataclasses.field(default_factory=dict)  # residual autocorrelation time [samples]
+
+    @property
+    def adequate(self) -> bool:
+        return bool(self.verdict.adequate) if self.verdict is not None else False
+
+    @property
+    def warnings(self) -> list:
+        return list(self.verdict.warnings) if self.verdict is not None else []
 
     def as_json(self) -> dict:
         u = self.uncertainty
         out = {"parameters": {}, "rms": {k: float(v) for k, v in self.rms.items()},
-               "converged": bool(self.converged), "iterations": int(self.iterations)}
+               "converged": bool(self.converged), "iterations": int(self.iterations),
+               "adequate": self.adequate, "warnings": self.warnings}
         for i, n in enumerate(self.names):
             finite = bool(np.isfinite(u.std[i]))
             out["parameters"][n] = {
@@ -102,6 +126,10 @@ class FitResult:
         out["validation_rms"] = {k: float(v) for k, v in self.validation_rms.items()}
         out["noise_std"] = {k: float(v) for k, v in self.sigma.items()}
         out["noise_known"] = bool(self.noise_known)
+        out["sample_noise"] = {k: float(v) for k, v in self.sample_noise.items()}
+        out["residual_lag1"] = {k: float(v) for k, v in
+                                (self.verdict.lag1 if self.verdict else {}).items()}
+        out["residual_tau"] = {k: float(v) for k, v in self.tau.items()}
         out["correlation"] = {"names": list(self.names),
                               "matrix": np.nan_to_num(u.correlation).round(6).tolist()}
         out["identifiability"] = {"singular_values": u.singular_values.tolist(),
@@ -210,17 +238,17 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
 
     sigma_meta = _noise_from_meta(logs, channels) if noise is None else noise
     noise_known = sigma_meta is not None
+    # The noise level of each channel read off its samples alone: the first weights when the
+    # log states none, and what the residuals are judged against (identify/verdict.py).
+    sample_noise = _sample_noise(logs, channels)
     if noise_known:
         sigma = np.array([sigma_meta[c] for c in channels])
     else:
-        spread = np.array([np.std(np.concatenate([lg.columns[c] for lg in logs if c in lg.columns]))
-                           for c in channels])
-        sigma = np.maximum(_ROUGH_NOISE_FRACTION * spread, 1e-9)
+        sigma = np.array([sample_noise[c] for c in channels])
 
     problem = Problem(seg, base, fit, sigma, substeps, scheme)
     P = problem.P
     N = problem.N
-    x0 = np.concatenate([np.zeros(P), seg.state_guess.ravel()])
     rows_per_seg = seg.mask[0].size
     n_data = S * rows_per_seg
     seg_of_row = np.repeat(np.arange(S), rows_per_seg)
@@ -229,6 +257,25 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
                                  n_data + np.nonzero(~validation[cont_seg])[0]])
     state_cols = P + np.arange(N * S).reshape(S, N)
     free_train = np.concatenate([np.arange(P), state_cols[~validation].ravel()])
+    # The search stays within a factor of the start values (log space): beyond it lies no
+    # physical rover, only the far side of a saturated tyre's flat cost.
+    lower = np.full(P + N * S, -np.inf)
+    upper = np.full(P + N * S, np.inf)
+    lower[:P], upper[:P] = -np.log(_BOUND_FACTOR), np.log(_BOUND_FACTOR)
+
+    def say(stage):
+        if progress is not None:
+            progress(stage, None)
+
+    # 1. Segment states from the measurements, then fitted with the parameters held at their
+    # start values (identify/segment_states.py): a fit started at the optimum stays there.
+    theta0 = np.zeros(P)
+    say("segment states (parameters held)")
+    guess, _ = best_candidates(problem, theta0, seg.state_candidates, _HUBER_K)
+    first = fit_segment_states(problem, theta0, guess, max_iter=_STATE_ITERATIONS,
+                               huber_k=_HUBER_K)
+    iterations = first.iterations
+    x0 = np.concatenate([theta0, first.states.ravel()])
 
     def rj(x):
         return problem.residual_and_blocks(x[:P], x[P:].reshape(S, N))
@@ -243,8 +290,8 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     def solve(x_init, free, rows, iters, robust=False):
         if method == "lm":
             return levenberg_marquardt(rj_huber if robust else rj, res_huber if robust else res,
-                                       x_init, free, rows,
-                                       max_iter=iters, progress=progress)
+                                       x_init, free, rows, max_iter=iters,
+                                       progress=progress, lower=lower, upper=upper)
         if method == "lbfgs":
             f = rj_huber if robust else rj
 
@@ -266,82 +313,133 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
             return out
         raise ParameterError(f"unknown method '{method}' (known: lm, lbfgs)")
 
-    # Continuation on the continuity penalty: with loose links every segment first fits its
-    # own samples (nearly independent short problems, close to linear), and the parameters
-    # move with them; the links are then tightened to their final weight. Straight at full
-    # weight the penalty's narrow valley makes Levenberg-Marquardt crawl.
-    iterations, history = 0, []
+    # 2. Continuation on the continuity penalty: with loose links every segment first fits
+    # its own samples (nearly independent short problems, close to linear), and the
+    # parameters move with them; the links are then tightened to their final weight.
+    # Straight at full weight the penalty's narrow valley makes Levenberg-Marquardt crawl.
+    history = []
     x_start = x0
-    for weight, iters in _CONTINUATION:
+    for k, (weight, iters) in enumerate(_CONTINUATION):
         problem.continuity_weight = weight
+        say(f"continuation {k + 1}/{len(_CONTINUATION)} (robust, link weight {weight:g})")
         result = solve(x_start, free_train, train_rows, min(iters, max_iter), robust=True)
         iterations += result.iterations
         history += result.history
         x_start = result.x
 
-    def segment_rms(x):
-        r = res(x)[:n_data].reshape(S, rows_per_seg)
-        counted = np.maximum(seg.mask.reshape(S, -1).sum(1), 1)
-        return np.sqrt(np.sum(r * r, axis=1) / counted)
-
+    # 3. Restarts: a training segment still far from its samples is refitted from each of
+    # its candidate guesses with the current parameters; the best restart is kept where it
+    # fits that segment better.
     restarted = []
-    if method == "lm":
-        rms_seg = segment_rms(x_start)
-        bad = np.nonzero((rms_seg > _RESTART_RMS) & ~validation)[0]
-        if bad.size:
-            x_try = x_start.copy()
-            x_try[state_cols[bad].ravel()] = seg.state_guess[bad].ravel()
-            out, x_new = _fit_states(problem, x_try, bad, _RESTART_ITERATIONS)
+    theta = x_start[:P]
+    states = x_start[P:].reshape(S, N).copy()
+    rms_seg = segment_rms(problem, theta, states)
+    bad = np.nonzero((rms_seg > _RESTART_RMS) & ~validation)[0]
+    if bad.size:
+        say(f"restarting {bad.size} segment(s) from their guesses")
+        best_rms, best_states = rms_seg.copy(), states.copy()
+        for cand in seg.state_candidates:
+            trial = states.copy()
+            trial[bad] = cand[bad]
+            out = fit_segment_states(problem, theta, trial, bad, _RESTART_ITERATIONS,
+                                     huber_k=_HUBER_K)
             iterations += out.iterations
-            rms_new = segment_rms(x_new)
-            for s in bad[rms_new[bad] < rms_seg[bad]]:
-                x_start[state_cols[s]] = x_new[state_cols[s]]
-                restarted.append((int(s), float(rms_seg[s]), float(rms_new[s])))
+            better = bad[out.rms[bad] < best_rms[bad]]
+            best_rms[better], best_states[better] = out.rms[better], out.states[better]
+        for s_ in bad[best_rms[bad] < rms_seg[bad]]:
+            restarted.append((int(s_), float(rms_seg[s_]), float(best_rms[s_])))
+        x_start = np.concatenate([theta, best_states.ravel()])
+
+    # 4. Plain least squares from there: its Gauss-Newton covariance is the reported one.
+    say("final least squares")
     result = solve(x_start, free_train, train_rows, max_iter)
     iterations += result.iterations
     history += result.history
     if not noise_known:
-        # Second pass: noise levels from the residual RMS of each channel.
+        # Second pass: noise levels from the residual RMS of each channel (the right weights
+        # for a right model; the verdict judges the residuals against the samples' own noise).
         pred = problem.predictions(result.x[:P], result.x[P:].reshape(S, N))[0]
         m = seg.mask & ~validation[:, None, None]
         err = (pred - seg.y)
         rms = np.sqrt(np.array([np.sum((err[..., k] ** 2)[m[..., k]]) / max(m[..., k].sum(), 1)
                                 for k in range(len(channels))]))
-        problem.sigma = np.maximum(rms, 1e-12)
+        problem.sigma = np.maximum(rms, 1e-12 * np.maximum(sigma, 1e-300))
         sigma = problem.sigma
+        say("final least squares (noise levels from the residuals)")
         result = solve(result.x, free_train, train_rows, max_iter)
         iterations += result.iterations
         history += result.history
     x = result.x
-    unc = gauss_newton_uncertainty(result.jacobian, result.residual, P, fit,
-                                   problem.values(x[:P]), noise_known)
 
+    # Residual structure in time: the integrated autocorrelation time of each channel's
+    # training residuals widens that channel's share of the covariance (a sandwich).
     pred, _ = problem.predictions(x[:P], x[P:].reshape(S, N))
+    m_train = seg.mask & ~validation[:, None, None]
+    max_lag = max(1, min(seg.mask.shape[1] // 2, _MAX_LAG))
+    lag1, tau = {}, {}
+    for k, c in enumerate(channels):
+        rho = autocorrelation((pred - seg.y)[..., k], m_train[..., k], max_lag)
+        lag1[c] = float(rho[1])
+        tau[c] = integrated_autocorrelation_time(rho)
+    tau_rows = np.concatenate([np.broadcast_to(np.array([tau[c] for c in channels]),
+                                               seg.mask.shape).ravel(),
+                               np.ones(len(problem.valid_next) * N)])[train_rows]
+    unc = gauss_newton_uncertainty(result.jacobian, result.residual, P, fit,
+                                   problem.values(x[:P]), noise_known, row_inflation=tau_rows)
+    train_seg_rms = segment_rms(problem, x[:P], x[P:].reshape(S, N))
+
     validation_rms = {}
     if validation.any():
-        # x with the held-out segments' states refitted (nothing else moves)
-        _, x = _fit_states(problem, x, np.nonzero(validation)[0], 15)
+        # The held-out segments' states refitted (nothing else moves), from the better of
+        # the parameters' rollout of their guesses and the states the fit left them.
+        say("held-out segments (states only)")
+        val = np.nonzero(validation)[0]
+        theta = x[:P]
+        states = x[P:].reshape(S, N).copy()
+        cand, _ = best_candidates(problem, theta, seg.state_candidates, _HUBER_K)
+        states[val] = cand[val]
+        out = fit_segment_states(problem, theta, states, val, _VALIDATION_ITERATIONS)
+        x = np.concatenate([theta, out.states.ravel()])
         pred, _ = problem.predictions(x[:P], x[P:].reshape(S, N))
         m = seg.mask & validation[:, None, None]
         validation_rms = _rms(pred, seg.y, m, channels)
     rms = _rms(pred, seg.y, seg.mask & ~validation[:, None, None], channels)
+    at_bound = [n for i, n in enumerate(fit)
+                if abs(abs(x[i]) - np.log(_BOUND_FACTOR)) < 1e-9]
+    times = np.stack([seg.t[:, 0], seg.t[:, -1] + seg.dt[:, -1]], axis=1)
+    verdict = judge(channels=channels, rms=rms,
+                    noise_level=(dict(zip(channels, map(float, problem.sigma))) if noise_known
+                                 else sample_noise),
+                    noise_known=noise_known, lag1=lag1, tau=tau,
+                    segment_rms=train_seg_rms, segment_times=times, training=~validation,
+                    validation_rms=validation_rms, optimiser_converged=result.converged,
+                    optimiser_message=result.message, at_bound=at_bound)
     return FitResult(names=fit, values=problem.values(x[:P]),
                      start=problem.ref_values, uncertainty=unc, rms=rms,
                      validation_rms=validation_rms, sigma=dict(zip(channels, map(float, sigma))),
-                     noise_known=noise_known, converged=result.converged, iterations=iterations,
+                     noise_known=noise_known, converged=verdict.converged, iterations=iterations,
                      seconds=time.perf_counter() - t_start, history=history, problem=problem,
                      x=x, train_rows=train_rows, validation_segments=np.nonzero(validation)[0],
-                     method=method, restarted=restarted)
+                     method=method, restarted=restarted, verdict=verdict,
+                     sample_noise=sample_noise, tau=tau)
 
 
-def _fit_states(problem: Problem, x: np.ndarray, segments: np.ndarray, max_iter: int):
-    """Levenberg-Marquardt on the initial states of `segments` alone, everything else held
-    (`StatesOnly`: slot rollouts and forward differences instead of full Jacobians). Returns
-    the solve and the full unknown vector at its end."""
-    sub = StatesOnly(problem, x, segments)
-    out = levenberg_marquardt(sub.residual_and_jacobian, sub.residual, sub.x0,
-                              np.arange(sub.x0.size), max_iter=max_iter)
-    return out, sub.full(out.x)
+def _sample_noise(logs, channels) -> dict:
+    """Per channel, the noise level read off the samples (identify/signals.py), pooled over
+    the logs by their sample counts; floored at 1e-9 of the channel's spread so a noise-free
+    log still has finite weights."""
+    out = {}
+    for c in channels:
+        num, den, spread = 0.0, 0, 0.0
+        for lg in logs:
+            if c in lg.columns:
+                v = lg.columns[c]
+                n = int(np.count_nonzero(np.isfinite(v)))
+                num += n * difference_noise(lg.t, v) ** 2
+                den += n
+                spread = max(spread, float(np.nanstd(v)))
+        out[c] = max(float(np.sqrt(num / max(den, 1))), 1e-9 * spread, 1e-300)
+    return out
 
 
 def _huber(rj, res, k):

@@ -155,6 +155,21 @@ def scale_rows(J, d):
     return J
 
 
+def scaled_rows(J, d):
+    """A copy of J (dense or in blocks, restricted or not) with its row i multiplied by d[i],
+    d over J's own rows."""
+    if not isinstance(J, SegmentJacobian):
+        return J * np.asarray(d)[:, None]
+    full = np.ones(J.n_rows)
+    full[slice(None) if J.rows is None else J.rows] = d
+    n_data = J.S * J.R
+    dd = full[:n_data].reshape(J.S, J.R, 1)
+    dl = full[n_data:].reshape(J.K, J.N)
+    return SegmentJacobian(J.data_p * dd, J.data_s * dd, J.link_p * dl[..., None],
+                           J.link_from * dl[..., None], J.link_to * dl, J.link_seg,
+                           J.link_next, J.rows, J.free)
+
+
 def gram(J) -> np.ndarray:
     """J^T J of a dense or a block Jacobian."""
     return J.gram() if isinstance(J, SegmentJacobian) else J.T @ J

@@ -222,6 +222,20 @@ class Problem:
                             self.valid_next, self.next_index)
         return r, J
 
+    def segment_residuals(self, theta, states) -> np.ndarray:
+        """(S, R) weighted data residuals of every segment (no continuity rows)."""
+        pred, _ = self.predictions(theta, states)
+        return ((pred - self.seg.y) * self._weights()).reshape(self.S, -1)
+
+    def segment_blocks(self, theta, states):
+        """(S, R) weighted data residuals and (S, R, N) their derivatives with respect to
+        each segment's own start state (one evaluation of the Jacobian program)."""
+        (pred, _), (dpred, _) = self._jvps(jnp.asarray(theta), jnp.asarray(states))
+        w = self._weights()
+        r = ((np.asarray(pred) - self.seg.y) * w).reshape(self.S, -1)
+        Js = (np.asarray(dpred)[self.P:] * w[None]).reshape(self.N, self.S, -1)
+        return r, np.ascontiguousarray(Js.transpose(1, 2, 0))
+
     def residual_and_jacobian(self, theta, states):
         """Residual vector r and dense Jacobian dr/d(theta, states) (states flattened S x N)."""
         r, J = self.residual_and_blocks(theta, states)

@@ -39,9 +39,15 @@ def table(result: FitResult, truth: dict | None = None) -> str:
     if result.validation_rms:
         lines.append("rms of residuals (held out): " + ", ".join(
             f"{c}={v:.3g}" for c, v in result.validation_rms.items()))
-    lines.append(f"noise levels {'from the log metadata' if result.noise_known else 'estimated from the residuals'}")
+    if result.noise_known:
+        lines.append("noise levels from the log metadata")
+    else:
+        lines.append("noise levels estimated from the residuals; read off the samples: " + ", ".join(
+            f"{c}={v:.3g}" for c, v in result.sample_noise.items()))
     lines.append(f"converged: {result.converged} after {result.iterations} iterations "
                  f"({result.method}, {result.seconds:.1f} s)")
+    lines.append(f"adequate: {result.adequate} (does the model explain the data?)")
+    lines += [f"  - {w}" for w in result.warnings]
     if u.statements:
         lines.append("identifiability:")
         lines += [f"  - {s}" for s in u.statements]

@@ -9,8 +9,9 @@ The fit (data.py, problem.py, fit.py, cli.py, report.py) is written once against
 - the segment state vector: `state_size` numbers a multiple-shooting segment starts from (the
   states that enter the dynamics), `state_from_vector` / `vector_from_state` to and from the
   model's state, and `continuity_scale` per component;
-- `guess_states(log, starts, params)`: first guesses of segment start states from the
-  measured columns;
+- `guess_states(log, starts, params)`: candidate first guesses (K, S, N) of segment start
+  states from the measured columns (the fit keeps per segment the candidate that explains
+  it best);
 - `inputs` (the log columns replayed as the held command, in command order), `outputs` (the
   log columns the model predicts; a fit compares those a log has), `default_fit`, and `log_kind`
   (what `rover_jax.logs.read_log` and the simulator's metadata "rover" call it).
@@ -38,6 +39,8 @@ from rover_jax.params import ParameterError
 from rover_jax.rollout import PLANAR_ROLLED as PLANAR_ROVER
 from rover_jax.rollout import Rover
 
+from .signals import local_quadratic
+
 
 # eq=False: hashed by identity, so a description is a static argument of the jitted
 # residual functions (its continuity scale is an array) and each rover compiles once.
@@ -54,7 +57,7 @@ class RoverID:
     vector_from_state: Callable  # the model's state -> (state_size,)
     state_names: tuple[str, ...]  # one per vector component (for messages and reports)
     continuity_scale: np.ndarray  # (state_size,) [SI]
-    guess_states: Callable  # (log, starts, params) -> (len(starts), state_size)
+    guess_states: Callable  # (log, starts, params) -> (K, len(starts), state_size)
     inputs: tuple[str, ...]
     outputs: tuple[str, ...]
     default_fit: tuple[str, ...]
@@ -63,6 +66,12 @@ class RoverID:
 
 # Segment starts slower than this [m/s] are guessed at rest (see the guesses below).
 _REST_SPEED = 0.05
+# Half-widths [s] of the local quadratic fits of the guesses: positions' values, their
+# slopes (the speed guess; noise on it falls as the window's length to the -1.5), spin rates
+# (a wheel breaking loose changes its spin within a few tens of milliseconds).
+_VALUE_WINDOW = 0.06
+_SLOPE_WINDOW = 0.15
+_SPIN_WINDOW = 0.03
 
 
 def _integrated_position(log, pos: str, rate: str) -> np.ndarray | None:
@@ -94,51 +103,74 @@ def _planar_to_vector(s: State):
     return jnp.concatenate([s.q[:4], s.qd])
 
 
+def _smoothed(log, name, at, half_width):
+    """Local-quadratic value and slope of a measured column at sample indices `at`."""
+    return local_quadratic(log.t, log.columns[name], at, half_width)
+
+
 def _planar_guess(log, starts: np.ndarray, params) -> np.ndarray:
-    """Initial states from the measurements where they exist, else from neighbours."""
+    """Candidate start states (K, len(starts), 10) read off the measurements.
+
+    Values and rates are local quadratic fits (identify/signals.py), never differences of
+    neighbouring samples: a position's noise differentiates to speeds far off. Without a
+    measured rate the slope of its position serves, without either the rate is zero (z,
+    pitch: the suspension's fast modes settle within a segment anyway). The forward speed
+    without x or vx comes from a wheel assumed rolling, and X from that speed integrated from
+    0 at the log's start. A wheel's spin rate is either rolling without slip at that speed
+    (a good start in the linear tyre range, where a spin rate's noise alone can mean a
+    saturated slip at low speed) or its smoothed measurement (a wheel spinning out); every
+    combination is a candidate, and the states-only fit keeps per segment the one that
+    explains the segment best (identify/segment_states.py).
+    """
     R = (float(params.R_F), float(params.R_R))
-    psi0 = float(params.psi0)
-    cols = log.columns
-    t = log.t
-    out = np.zeros((len(starts), 10))
-
-    def deriv(name):
-        return np.gradient(cols[name], t) if name in cols else None
-
-    for k, name in enumerate(_PLANAR_STATES):
-        if name in ("omega_f", "omega_r"):
-            continue
-        if name in cols:
-            out[:, k] = cols[name][starts]
-            continue
-        base = {"vx": "x", "vz": "z", "pitch_rate": "pitch", "arm_rate": "arm"}.get(name)
-        if base is not None and base in cols:
-            out[:, k] = deriv(base)[starts]
-        elif name == "arm":
-            out[:, k] = psi0
+    cols, t = log.columns, log.t
+    base = np.zeros((len(starts), 10))
+    for k, (pos, rate) in enumerate((("x", "vx"), ("z", "vz"), ("pitch", "pitch_rate"),
+                                     ("arm", "arm_rate"))):
+        if pos in cols:
+            base[:, k] = _smoothed(log, pos, starts, _VALUE_WINDOW)[0]
+            base[:, 4 + k] = _smoothed(log, pos, starts, _SLOPE_WINDOW)[1]
+        elif pos == "arm":
+            base[:, k] = float(params.psi0)
+        if rate in cols:
+            base[:, 4 + k] = _smoothed(log, rate, starts, _VALUE_WINDOW)[0]
     # Position: the terrain under the wheels depends on X to a fraction of a bump, while a
-    # position sensor is often far noisier than a speed sensor (with the simulator's
-    # relative noise, 0.1 m against 0.01 m/s on the example log). A segment started a bump
-    # away stalls in a wrong minimum, so X is guessed from the integrated speed, offset to
-    # match the measured positions in the least-squares sense.
+    # position sensor is often far noisier than a speed sensor; with both, X is the
+    # integrated speed offset to match the measured positions in the least-squares sense.
     x = _integrated_position(log, "x", "vx")
     if x is not None:
-        out[:, 0] = x[starts]
-    # Wheel spin: rolling without slip at the measured ground speed. A measured spin rate is
-    # a worse first guess: at low speed its noise alone means large slip, where the tyre
-    # force saturates and its gradient vanishes, and the fit can stall there; from zero slip
-    # (the linear tyre range) it moves to the true slip, saturated or not.
-    # Below the slip regularisation speed even a small speed error is a large slip (at
-    # 1 cm/s, 20% with v_eps = 5 cm/s); a start that slow is taken as rolling from rest.
-    if "vx" in cols or "x" in cols:
-        speed = np.where(np.abs(out[:, 4]) < _REST_SPEED, 0.0, out[:, 4])
-        out[:, 4] = speed
-        out[:, 8], out[:, 9] = speed / R[0], speed / R[1]
-    else:
-        for k, name in ((8, "omega_f"), (9, "omega_r")):
-            if name in cols:
-                out[:, k] = cols[name][starts]
-    return out
+        base[:, 0] = x[starts]
+    spins = {w: _smoothed(log, f"omega_{w}", starts, _SPIN_WINDOW)[0]
+             for w in ("f", "r") if f"omega_{w}" in cols}
+    speeds = [base[:, 4]]
+    if "x" not in cols and "vx" not in cols and spins:
+        # Each measured wheel taken as rolling; X from the slower of the two integrated
+        # (a spinning wheel overstates the speed, and a driven log spins more than it locks).
+        every = np.arange(len(t))
+        rolling = [R[i] * _smoothed(log, f"omega_{w}", every, _SPIN_WINDOW)[0]
+                   for i, w in enumerate(("f", "r")) if w in spins]
+        v = rolling[0] if len(rolling) == 1 else np.where(
+            np.abs(rolling[0]) < np.abs(rolling[1]), rolling[0], rolling[1])
+        x_run = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(t))])
+        base[:, 0] = x_run[starts]
+        speeds = [r[starts] for r in rolling]
+    out = []
+    for speed in speeds:
+        # Below the slip regularisation speed even a small speed error is a large slip (at
+        # 1 cm/s, 20% with v_eps = 5 cm/s); a start that slow is taken as rolling from rest.
+        speed = np.where(np.abs(speed) < _REST_SPEED, 0.0, speed)
+        options = []
+        for i, w in enumerate(("f", "r")):
+            choice = [speed / R[i]]
+            if w in spins:
+                choice.append(spins[w])
+            options.append(choice)
+        for wf in options[0]:
+            for wr in options[1]:
+                c = base.copy()
+                c[:, 4], c[:, 8], c[:, 9] = speed, wf, wr
+                out.append(c)
+    return np.array(out)
 
 
 def _planar_required(meta) -> tuple[str, ...]:
@@ -181,7 +213,8 @@ def _fw_guess(log, starts: np.ndarray, params) -> np.ndarray:
     """Pose from the rates integrated (as the planar X), rates as measured (else the
     derivative of the pose), spins rolling without slip at each wheel's own forward speed
     over ground (body twist and steering angle at the start, eq 38), for the reason the
-    planar guess gives; measured spin rates only where the log has no body velocity."""
+    planar guess gives, and as a second candidate the smoothed measured spin rates; measured
+    spin rates alone where the log has no body velocity."""
     cols, t = log.columns, log.t
     out = np.zeros((len(starts), 10))
     for k, (pos, rate) in enumerate((("x", "vx"), ("y", "vy"), ("yaw", "yaw_rate"))):
@@ -205,7 +238,12 @@ def _fw_guess(log, starts: np.ndarray, params) -> np.ndarray:
         for i, w in enumerate(_WHEELS):
             if f"omega_{w}" in cols:
                 out[:, 6 + i] = cols[f"omega_{w}"][starts]
-    return out
+        return out[None]
+    measured = out.copy()
+    for i, w in enumerate(_WHEELS):
+        if f"omega_{w}" in cols:
+            measured[:, 6 + i] = local_quadratic(t, cols[f"omega_{w}"], starts, _SPIN_WINDOW)[0]
+    return np.stack([out, measured])
 
 
 FOUR_WHEEL = RoverID(

@@ -47,7 +47,8 @@ def column_floor(d):
 
 def levenberg_marquardt(residual_and_jacobian: Callable, residual: Callable, x0: np.ndarray,
                         free: np.ndarray, rows: np.ndarray | None = None, max_iter: int = 50,
-                        ftol: float = 1e-6, xtol: float = 1e-9, progress: Callable | None = None
+                        ftol: float = 1e-6, xtol: float = 1e-9, progress: Callable | None = None,
+                        lower: np.ndarray | None = None, upper: np.ndarray | None = None
                         ) -> SolveResult:
     """Levenberg-Marquardt with Marquardt's diagonal scaling and Nielsen's damping update.
 
@@ -56,6 +57,8 @@ def levenberg_marquardt(residual_and_jacobian: Callable, residual: Callable, x0:
     then costs no Jacobian).
     Columns with no sensitivity (a parameter the data cannot see) get a floor on their
     scaling so the step stays finite; they simply do not move.
+    lower, upper: bounds on x (full length, +-inf where free): a step is projected onto
+    them, and the model's predicted decrease is that of the projected step.
     """
     x = np.array(x0, dtype=float)
     free = np.asarray(free)
@@ -81,6 +84,10 @@ def levenberg_marquardt(residual_and_jacobian: Callable, residual: Callable, x0:
                 continue
             x_new = x.copy()
             x_new[free] += step
+            if lower is not None or upper is not None:
+                x_new = np.clip(x_new, -np.inf if lower is None else lower,
+                                np.inf if upper is None else upper)
+                step = x_new[free] - x[free]
             r_new = residual(x_new)[sel]
             cost_new = 0.5 * float(r_new @ r_new) if np.all(np.isfinite(r_new)) else np.inf
             predicted = -(g @ step) - 0.5 * step @ A @ step

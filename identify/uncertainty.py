@@ -14,7 +14,7 @@ import dataclasses
 
 import numpy as np
 
-from .jacobian import gram
+from .jacobian import gram, scaled_rows
 
 # A parameter whose relative standard deviation exceeds this is reported as not identifiable
 # from the data (its interval is still given, and is wide).
@@ -52,9 +52,17 @@ def _combination_words(names, v, threshold=0.25):
 
 
 def gauss_newton_uncertainty(J: np.ndarray, residual: np.ndarray, n_params: int,
-                             names, values, noise_known: bool) -> Uncertainty:
+                             names, values, noise_known: bool,
+                             row_inflation: np.ndarray | None = None) -> Uncertainty:
     """J: weighted Jacobian at the optimum (dense or in blocks), columns = P log-parameters
-    then the states."""
+    then the states.
+
+    row_inflation: per row of J, the factor by which correlation in time inflates that row's
+    noise variance (the integrated autocorrelation time of its channel's residuals; 1 for
+    white noise). The covariance is then the sandwich A^+ B A^+ with A = J^T J and
+    B = J^T diag(row_inflation) J: the long-run variance of the score J^T r under noise whose
+    correlation time is short against the time over which J changes (a per-channel
+    Newey-West estimate). Identifiability is judged on A, the information the data carry."""
     names = tuple(names)
     P = n_params
     n, m = J.shape
@@ -85,6 +93,13 @@ def gauss_newton_uncertainty(J: np.ndarray, residual: np.ndarray, n_params: int,
     inv = np.zeros_like(evals)
     inv[resolved] = 1.0 / evals[resolved]
     cov = scale * (evecs * inv) @ evecs.T
+    if row_inflation is not None and np.any(np.asarray(row_inflation) > 1.0):
+        A_pinv = np.linalg.pinv(A, rcond=RCOND, hermitian=True)
+        B = gram(scaled_rows(J, np.sqrt(row_inflation)))
+        sandwich = (A_pinv @ B @ A_pinv)[:P, :P]
+        # The sandwich on the resolved directions only; unresolved ones stay infinite below.
+        proj = (evecs[:, resolved]) @ evecs[:, resolved].T
+        cov = scale * proj @ (0.5 * (sandwich + sandwich.T)) @ proj
     var = np.diag(cov).copy()
     # A parameter with weight in an unresolved direction has no finite variance.
     unresolved_weight = (evecs[:, ~resolved] ** 2).sum(axis=1) if (~resolved).any() else np.zeros(P)
