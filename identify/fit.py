@@ -38,7 +38,7 @@ from .data import build_segments, check_logs, terrain_for_log
 from .jacobian import gram, restrict, rmatvec, scale_rows
 from .problem import Problem
 from .rovers import RoverID
-from .segment_states import best_candidates, fit_segment_states, segment_rms
+from .segment_states import initial_states, segment_rms
 from .signals import autocorrelation, difference_noise, integrated_autocorrelation_time
 from .solvers import column_floor, levenberg_marquardt, optax_then_lbfgs
 from .uncertainty import Uncertainty, gauss_newton_uncertainty
@@ -49,8 +49,8 @@ DEFAULT_FIT = rovers_mod.PLANAR.default_fit  # the four-wheel rover's: rovers.FO
 _BOUND_FACTOR = 50.0
 # Levenberg-Marquardt iterations of the states-only fits: every segment at the start, the
 # held-out segments for validation.
-_STATE_ITERATIONS = 15
-_VALIDATION_ITERATIONS = 15
+_STATE_ITERATIONS = 8
+_VALIDATION_ITERATIONS = 10
 # Longest lag [samples] of the residual autocorrelation behind the intervals' widening.
 _MAX_LAG = 50
 # (continuity weight, iteration budget) of the continuation stages before the final one.
@@ -69,7 +69,7 @@ _HUBER_K = 3.0
 # the restart is kept where it fits that segment better. Then the plain least-squares fit
 # (whose Gauss-Newton covariance is the reported uncertainty) runs from there.
 _RESTART_RMS = 2.0
-_RESTART_ITERATIONS = 10
+_RESTART_ITERATIONS = 8
 # --method lbfgs: L-BFGS iterations per Levenberg-Marquardt iteration of a stage's budget
 # (an L-BFGS iteration learns one curvature pair; an LM iteration solves the Gauss-Newton
 # model exactly).
@@ -271,9 +271,10 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     # start values (identify/segment_states.py): a fit started at the optimum stays there.
     theta0 = np.zeros(P)
     say("segment states (parameters held)")
-    guess, _ = best_candidates(problem, theta0, seg.state_candidates, _HUBER_K)
-    first = fit_segment_states(problem, theta0, guess, max_iter=_STATE_ITERATIONS,
-                               huber_k=_HUBER_K)
+    # No multi-start here: at start values far from the truth every segment fits poorly,
+    # and which candidate is right is better told once the parameters have moved (step 3).
+    first = initial_states(problem, theta0, seg.state_candidates, max_iter=_STATE_ITERATIONS,
+                           huber_k=_HUBER_K, restart_rms=np.inf)
     iterations = first.iterations
     x0 = np.concatenate([theta0, first.states.ravel()])
 
@@ -337,18 +338,13 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     bad = np.nonzero((rms_seg > _RESTART_RMS) & ~validation)[0]
     if bad.size:
         say(f"restarting {bad.size} segment(s) from their guesses")
-        best_rms, best_states = rms_seg.copy(), states.copy()
-        for cand in seg.state_candidates:
-            trial = states.copy()
-            trial[bad] = cand[bad]
-            out = fit_segment_states(problem, theta, trial, bad, _RESTART_ITERATIONS,
-                                     huber_k=_HUBER_K)
-            iterations += out.iterations
-            better = bad[out.rms[bad] < best_rms[bad]]
-            best_rms[better], best_states[better] = out.rms[better], out.states[better]
-        for s_ in bad[best_rms[bad] < rms_seg[bad]]:
-            restarted.append((int(s_), float(rms_seg[s_]), float(best_rms[s_])))
-        x_start = np.concatenate([theta, best_states.ravel()])
+        out = initial_states(problem, theta, seg.state_candidates, bad, _RESTART_ITERATIONS,
+                             huber_k=_HUBER_K, restart_rms=_RESTART_RMS, states=states)
+        iterations += out.iterations
+        for s_ in bad[out.rms[bad] < rms_seg[bad]]:
+            states[s_] = out.states[s_]
+            restarted.append((int(s_), float(rms_seg[s_]), float(out.rms[s_])))
+        x_start = np.concatenate([theta, states.ravel()])
 
     # 4. Plain least squares from there: its Gauss-Newton covariance is the reported one.
     say("final least squares")
@@ -396,9 +392,9 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
         val = np.nonzero(validation)[0]
         theta = x[:P]
         states = x[P:].reshape(S, N).copy()
-        cand, _ = best_candidates(problem, theta, seg.state_candidates, _HUBER_K)
-        states[val] = cand[val]
-        out = fit_segment_states(problem, theta, states, val, _VALIDATION_ITERATIONS)
+        out = initial_states(problem, theta, seg.state_candidates, val,
+                             _VALIDATION_ITERATIONS, huber_k=None, restart_rms=_RESTART_RMS,
+                             states=states)
         x = np.concatenate([theta, out.states.ravel()])
         pred, _ = problem.predictions(x[:P], x[P:].reshape(S, N))
         m = seg.mask & validation[:, None, None]

@@ -70,6 +70,10 @@ def _segment_outputs(theta, states, ref_values, base, terrains, inputs, u_sample
 
 
 _STATIC = ("names", "channels", "substeps", "scheme", "rover")
+# States-only Jacobians of up to this many primal calls' worth of slots are taken by
+# forward differences (identify/segment_states.py); a primal call costs about 1/14 of one of
+# the tangent program.
+_FD_SLOT_CALLS = 4
 # Compiled through `_programs` below, which keeps them for every Problem of the same shapes.
 _outputs_jit = jax.jit(_segment_outputs, static_argnames=_STATIC)
 
@@ -227,14 +231,49 @@ class Problem:
         pred, _ = self.predictions(theta, states)
         return ((pred - self.seg.y) * self._weights()).reshape(self.S, -1)
 
-    def segment_blocks(self, theta, states):
-        """(S, R) weighted data residuals and (S, R, N) their derivatives with respect to
-        each segment's own start state (one evaluation of the Jacobian program)."""
-        (pred, _), (dpred, _) = self._jvps(jnp.asarray(theta), jnp.asarray(states))
+    def slot_residuals(self, theta, starts, slots, jacobian: bool = False):
+        """Weighted data residuals (M, R) of segments `slots` (M,) rolled out from `starts`
+        (M, N), and with `jacobian` their derivatives (M, R, N) with respect to those start
+        states: the compiled programs' S rollout slots filled with any segments, any number
+        of times (several start candidates of one segment side by side), S per call."""
+        S = self.S
+        slots = np.asarray(slots, int)
+        starts = np.asarray(starts, float)
+        M, N = starts.shape
+        if jacobian and M * (N + 1) <= _FD_SLOT_CALLS * S:
+            return self._slot_differences(theta, starts, slots)
         w = self._weights()
-        r = ((np.asarray(pred) - self.seg.y) * w).reshape(self.S, -1)
-        Js = (np.asarray(dpred)[self.P:] * w[None]).reshape(self.N, self.S, -1)
-        return r, np.ascontiguousarray(Js.transpose(1, 2, 0))
+        rs, Js = [], []
+        for k in range(0, len(slots), S):
+            idx = slots[k:k + S]
+            n = len(idx)
+            fill = np.concatenate([idx, np.full(S - n, idx[0])])
+            st = np.concatenate([starts[k:k + S], np.repeat(starts[k:k + 1], S - n, 0)])
+            args = self._args(theta, st, fill)
+            outputs, tangents = _programs(args, self._static)
+            if jacobian:
+                (pred, _), (dpred, _) = tangents(*args)
+                dpred = np.asarray(dpred)[self.P:, :n] * w[idx][None]  # (N, n, L + 1, C)
+                Js.append(dpred.reshape(self.N, n, -1).transpose(1, 2, 0))
+            else:
+                pred, _ = outputs(*args)
+            rs.append(((np.asarray(pred)[:n] - self.seg.y[idx]) * w[idx]).reshape(n, -1))
+        r = np.concatenate(rs)
+        return (r, np.ascontiguousarray(np.concatenate(Js))) if jacobian else r
+
+    def _slot_differences(self, theta, starts, slots):
+        """slot_residuals with forward differences in the start states: M (N + 1) primal
+        slot rollouts, cheaper than the tangent program (P + N tangents of all S slots)
+        while they fill a few of its calls. They only steer a states-only solve."""
+        M, N = starts.shape
+        # Steps of 1e-7 of each component, or of 100 continuity scales near zero (smaller ones
+        # drown in the rollouts' round-off: a 2e-12 m step in z gave 1e-4 relative errors).
+        h = 1e-7 * np.maximum(np.abs(starts), 100.0 * self.continuity_scale)
+        shifted = [starts] + [starts + h[:, i:i + 1] * np.eye(N)[i] for i in range(N)]
+        r = self.slot_residuals(theta, np.concatenate(shifted), np.tile(slots, N + 1))
+        r = r.reshape(N + 1, M, -1)
+        J = (r[1:] - r[0][None]) / h.T[:, :, None]  # (N, M, R)
+        return r[0], np.ascontiguousarray(J.transpose(1, 2, 0))
 
     def residual_and_jacobian(self, theta, states):
         """Residual vector r and dense Jacobian dr/d(theta, states) (states flattened S x N)."""

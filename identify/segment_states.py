@@ -40,8 +40,7 @@ def _huber(r, k):
 def segment_rms(problem, theta, states) -> np.ndarray:
     """Data RMS [noise std] of each segment's counted samples."""
     r = problem.segment_residuals(theta, states)
-    counted = np.maximum(problem.seg.mask.reshape(problem.S, -1).sum(1), 1)
-    return np.sqrt(np.sum(r * r, axis=1) / counted)
+    return _rms(problem, r, np.arange(problem.S))
 
 
 def best_candidates(problem, theta, candidates: np.ndarray, huber_k: float | None = 3.0):
@@ -49,33 +48,74 @@ def best_candidates(problem, theta, candidates: np.ndarray, huber_k: float | Non
     that cost; a candidate whose rollout is not finite loses."""
     costs = []
     for cand in candidates:
-        r = problem.segment_residuals(theta, cand)
-        p, _ = _huber(r, huber_k)
+        p, _ = _huber(problem.segment_residuals(theta, cand), huber_k)
         c = 0.5 * np.sum(p * p, axis=1)
         costs.append(np.where(np.isfinite(c), c, np.inf))
     costs = np.array(costs)
     pick = np.argmin(costs, axis=0)
-    return candidates[pick, np.arange(candidates.shape[1])], costs[pick, np.arange(costs.shape[1])]
+    S = candidates.shape[1]
+    return candidates[pick, np.arange(S)], costs[pick, np.arange(S)]
+
+
+def _rms(problem, r, slots):
+    counted = np.maximum(problem.seg.mask.reshape(problem.S, -1).sum(1), 1)[slots]
+    return np.sqrt(np.sum(r * r, axis=1) / counted)
 
 
 def fit_segment_states(problem, theta, states, segments=None, max_iter: int = 15,
-                       huber_k: float | None = None, ftol: float = 1e-6) -> StatesFit:
-    """Levenberg-Marquardt on the start states of `segments` (default all), one damping per
-    segment, parameters `theta` held. Each iteration is one evaluation of the fit's Jacobian
-    program (all segments' state columns at once) and one of its residual program for the
-    trial states; a segment's step is accepted or rejected on its own cost alone, so a
-    segment far from its optimum does not hold back the others."""
-    S, N = problem.S, problem.N
+                       huber_k: float | None = None, candidates: np.ndarray | None = None,
+                       ftol: float = 1e-6) -> StatesFit:
+    """The start states of `segments` (default all) fitted with the parameters `theta` held,
+    from `states` or, given `candidates` (K, S, N), from every candidate side by side (a
+    multi-start in the compiled programs' slots), keeping per segment the fitted start with
+    the lowest data RMS. Returns all segments' states, the fitted ones replaced."""
+    S = problem.S
     states = np.array(states, dtype=float)
-    active = np.zeros(S, bool)
-    active[np.arange(S) if segments is None else np.asarray(segments, int)] = True
-    lam = np.full(S, 1e-3)
-    nu = np.full(S, 2.0)
+    segs = np.arange(S) if segments is None else np.asarray(segments, int)
+    if candidates is None:
+        slots, starts = segs, states[segs]
+    else:
+        K = candidates.shape[0]
+        slots = np.tile(segs, K)
+        starts = candidates[:, segs].reshape(K * len(segs), -1)
+    fitted, rms, evaluations = solve_slots(problem, theta, starts, slots, max_iter, huber_k,
+                                           ftol)
+    rms_all = np.full(S, np.nan)
+    for m, s in enumerate(slots):
+        if not rms[m] >= rms_all[s]:  # also where rms_all is still NaN
+            rms_all[s] = rms[m]
+            states[s] = fitted[m]
+    rms_out = segment_rms(problem, theta, states) if segments is None else None
+    if rms_out is None:
+        rms_out = np.full(S, np.nan)
+        rms_out[segs] = rms_all[segs]
+    return StatesFit(states=states, rms=rms_out, iterations=evaluations)
+
+
+def solve_slots(problem, theta, starts, slots, max_iter: int = 15,
+                huber_k: float | None = None, ftol: float = 1e-6):
+    """Levenberg-Marquardt on M start states (M, N) of segments `slots` (M,), one damping
+    per slot, parameters `theta` held. Each iteration is one evaluation of the fit's
+    Jacobian program per S slots and one of its residual program for the trial states; a
+    slot's step is accepted or rejected on its own cost alone, so a start far from its
+    optimum does not hold back the others. Returns the fitted starts, their data RMS [noise
+    std] and the number of Jacobian evaluations."""
+    slots = np.asarray(slots, int)
+    states = np.array(starts, dtype=float)
+    M, N = states.shape
+    active = np.ones(M, bool)
+    lam = np.full(M, 1e-3)
+    nu = np.full(M, 2.0)
 
     def evaluate(st):
-        r, Js = problem.segment_blocks(theta, st)
+        r, Js = problem.slot_residuals(theta, st, slots, jacobian=True)
         p, d = _huber(r, huber_k)
         return p, Js * d[..., None]
+
+    def cost_of(st):
+        p, _ = _huber(problem.slot_residuals(theta, st, slots), huber_k)
+        c = 0.5 * np.sum(p * p, axis=1)
+        return np.where(np.isfinite(c), c, np.inf)
 
     r, J = evaluate(states)
     cost = 0.5 * np.sum(r * r, axis=1)
@@ -87,22 +127,19 @@ def fit_segment_states(problem, theta, states, segments=None, max_iter: int = 15
         g = np.einsum("srn,sr->sn", J, r)
         diag = np.einsum("snn->sn", A)
         diag = np.maximum(diag, 1e-12 * np.maximum(diag.max(axis=1, keepdims=True), 1e-300))
-        # Up to a few damping increases per segment before the next Jacobian: the trial
+        # Up to a few damping increases per slot before the next Jacobian: the trial
         # rollouts are a fraction of a Jacobian's cost.
-        moved = np.zeros(S, bool)
+        moved = np.zeros(M, bool)
         pending = active.copy()
         for _ in range(4):
             if not pending.any():
                 break
-            step = np.zeros((S, N))
+            step = np.zeros((M, N))
             idx = np.nonzero(pending)[0]
-            M = A[idx] + lam[idx, None, None] * (np.eye(N)[None] * diag[idx, :, None])
-            step[idx] = -np.linalg.solve(M, g[idx][..., None])[..., 0]
+            Mx = A[idx] + lam[idx, None, None] * (np.eye(N)[None] * diag[idx, :, None])
+            step[idx] = -np.linalg.solve(Mx, g[idx][..., None])[..., 0]
             trial = states + step
-            r_t = problem.segment_residuals(theta, trial)
-            p_t, _ = _huber(r_t, huber_k)
-            cost_t = 0.5 * np.sum(p_t * p_t, axis=1)
-            cost_t = np.where(np.isfinite(cost_t), cost_t, np.inf)
+            cost_t = cost_of(trial)
             predicted = -np.einsum("sn,sn->s", g, step) - 0.5 * np.einsum(
                 "sn,snm,sm->s", step, A, step)
             with np.errstate(divide="ignore", invalid="ignore"):
@@ -126,5 +163,31 @@ def fit_segment_states(problem, theta, states, segments=None, max_iter: int = 15
         r, J = evaluate(states)
         cost = 0.5 * np.sum(r * r, axis=1)
         evaluations += 1
-    return StatesFit(states=states, rms=segment_rms(problem, theta, states),
-                     iterations=evaluations)
+    r = problem.slot_residuals(theta, states, slots)
+    rms = _rms(problem, r, slots)
+    return states, np.where(np.isfinite(rms), rms, np.inf), evaluations
+
+
+def initial_states(problem, theta, candidates: np.ndarray, segments=None, max_iter: int = 15,
+                   huber_k: float | None = 3.0, restart_rms: float = 2.0,
+                   states: np.ndarray | None = None) -> StatesFit:
+    """Start states of `segments` (default all) with the parameters held: the best of the
+    candidate guesses (K, S, N) by robust cost, fitted; a segment still above `restart_rms`
+    [noise std] then from every candidate side by side, the best fit kept. `states` (S, N):
+    the other segments' states (default the first candidate)."""
+    S = problem.S
+    segs = np.arange(S) if segments is None else np.asarray(segments, int)
+    guess, _ = best_candidates(problem, theta, candidates, huber_k)
+    start = np.array(candidates[0] if states is None else states, dtype=float)
+    start[segs] = guess[segs]
+    fit = fit_segment_states(problem, theta, start, segs, max_iter, huber_k)
+    bad = segs[fit.rms[segs] > restart_rms]
+    evaluations = fit.iterations
+    if bad.size and candidates.shape[0] > 1:
+        multi = fit_segment_states(problem, theta, fit.states, bad, max_iter, huber_k,
+                                   candidates=candidates)
+        evaluations += multi.iterations
+        better = bad[multi.rms[bad] < fit.rms[bad]]
+        fit.states[better] = multi.states[better]
+        fit.rms[better] = multi.rms[better]
+    return StatesFit(states=fit.states, rms=fit.rms, iterations=evaluations)
