@@ -130,6 +130,8 @@ class FitResult:
         out["residual_lag1"] = {k: float(v) for k, v in
                                 (self.verdict.lag1 if self.verdict else {}).items()}
         out["residual_tau"] = {k: float(v) for k, v in self.tau.items()}
+        out["level_ratio"] = {k: float(v) for k, v in
+                              (self.verdict.level_ratio if self.verdict else {}).items()}
         out["correlation"] = {"names": list(self.names),
                               "matrix": np.nan_to_num(u.correlation).round(6).tolist()}
         out["identifiability"] = {"singular_values": u.singular_values.tolist(),

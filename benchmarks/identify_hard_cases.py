@@ -1,0 +1,159 @@
+"""Identification on logs it was not developed on: success rate over generated hard cases.
+
+Each case is drawn from its seed alone: parameters up to +-40% from the preset (mu 0.45-0.9),
+an excitation from gentle (the --excite torques scaled to 0.35, linear tyres) to spin-out
+(1.4: wheels break loose, tyres saturate, on class D ground wheels lift off), ISO 8608
+class B-D ground, 6, 8 or 10 s, white noise of 0.5-3% of each channel's std, the noise
+levels stated in metadata or not, and one of four channel sets (all; no tyre forces; no x;
+wheel speeds and struts only). Every fit starts at the preset with the default --fit.
+
+A case succeeds when every parameter the fit calls identifiable is within tolerance (K_F,
+K_R, C_x, mu 3%, C_F, C_R 8%) with the truth inside its 95% interval, every parameter it
+calls not identifiable has no tight interval, and it never says `converged` at residuals far
+above the noise (that is a failure whatever the estimates).
+
+    python benchmarks/identify_hard_cases.py --n 40 --out hard_cases.jsonl
+
+The seeds (default from 7000) are used for nothing else: the method is not tuned on them.
+Results are appended one JSON line per case, so an interrupted run resumes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+PRESET = dict(K_F=28700.0, K_R=28700.0, C_F=2870.0, C_R=2870.0, C_x=1.5e4, mu=0.9)
+TOLERANCE = dict(K_F=0.03, K_R=0.03, C_x=0.03, mu=0.03, C_F=0.08, C_R=0.08)
+CHANNEL_SETS = {
+    "all": None,
+    "no forces": ("x", "z", "pitch", "arm", "vx", "vz", "pitch_rate", "arm_rate", "omega_f",
+                  "omega_r", "susp_f", "susp_r"),
+    "no x": ("z", "pitch", "arm", "pitch_rate", "arm_rate", "omega_f", "omega_r", "susp_f",
+             "susp_r"),
+    "wheels and struts": ("omega_f", "omega_r", "susp_f", "susp_r"),
+}
+INPUTS = ("t", "torque_f", "torque_r", "torque_arm")
+
+
+def draw_case(seed: int) -> dict:
+    rng = np.random.default_rng(seed)
+    truth = {k: float(v * rng.uniform(0.6, 1.4)) for k, v in PRESET.items()}
+    truth["mu"] = float(rng.uniform(0.45, 0.9))
+    return dict(seed=seed, truth=truth, scale=float(rng.uniform(0.35, 1.4)),
+                ground=str(rng.choice(["B", "C", "D"])), duration=float(rng.choice([6, 8, 10])),
+                noise=float(rng.uniform(0.005, 0.03)), metadata=bool(rng.random() < 0.5),
+                channels=str(rng.choice(list(CHANNEL_SETS))))
+
+
+def make_log(case: dict, folder: str) -> tuple[str, str]:
+    """Writes the case's log; returns its path and terrain spec."""
+    from rover_jax.cli import main
+    from rover_jax.logs import read_log, write_log
+
+    terrain = f"iso8608:{case['ground']},{case['seed']}"
+    sets = ",".join(f"{k}={v}" for k, v in case["truth"].items())
+    program = os.path.join(folder, "program.csv")
+    assert main(["simulate", "--excite", "--duration", str(case["duration"]), "--seed",
+                 str(case["seed"]), "--terrain", terrain, "--set", sets, "--out", program,
+                 "--quiet"]) == 0
+    lg = read_log(program)
+    cols = {k: np.asarray(v) for k, v in lg.columns.items()}
+    cols["torque_f"] = cols["torque_f"] * case["scale"]
+    cols["torque_r"] = cols["torque_r"] * case["scale"]
+    scaled = os.path.join(folder, "scaled.csv")
+    write_log(scaled, cols, {})
+    full = os.path.join(folder, "full.csv")
+    assert main(["simulate", "--inputs", scaled, "--terrain", terrain, "--set", sets,
+                 "--noise", str(case["noise"]), "--seed", str(case["seed"]), "--out", full,
+                 "--quiet"]) == 0
+    lg = read_log(full)
+    keep = CHANNEL_SETS[case["channels"]]
+    out_cols = {k: v for k, v in lg.columns.items()
+                if k in INPUTS or keep is None or k in keep}
+    meta = {"terrain": terrain}
+    if case["metadata"]:
+        meta["noise_std"] = {k: v for k, v in lg.meta["noise_std"].items() if k in out_cols}
+    path = os.path.join(folder, "case.csv")
+    write_log(path, out_cols, meta)
+    return path, terrain
+
+
+def judge_case(case: dict, fit: dict) -> tuple[bool, list[str]]:
+    kinds = []
+    for name, p in fit["parameters"].items():
+        truth = case["truth"][name]
+        if p["identifiable"]:
+            err = p["value"] / truth - 1.0
+            if abs(err) > TOLERANCE[name]:
+                kinds.append(f"{name} off {err:+.1%}")
+            lo, hi = p["ci95"]
+            if lo is None or not lo <= truth <= hi:
+                kinds.append(f"{name} interval misses")
+        elif p["std"] is not None and p["std"] < 0.05 * p["value"]:
+            kinds.append(f"{name} tight interval but flagged")
+    if fit.get("converged"):
+        ratios = fit.get("level_ratio", {})
+        if any(r > 3.0 for r in ratios.values()):
+            kinds.append("converged far above the noise")
+    return not kinds, kinds
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--n", type=int, default=40, help="number of cases")
+    ap.add_argument("--first-seed", type=int, default=7000)
+    ap.add_argument("--out", default="hard_cases.jsonl", help="JSON lines, one per case")
+    args = ap.parse_args(argv)
+    from rover_jax.cli import main as cli
+
+    done = set()
+    if os.path.exists(args.out):
+        with open(args.out) as fh:
+            done = {json.loads(line)["seed"] for line in fh if line.strip()}
+    for seed in range(args.first_seed, args.first_seed + args.n):
+        if seed in done:
+            continue
+        case = draw_case(seed)
+        with tempfile.TemporaryDirectory() as d:
+            t0 = time.perf_counter()
+            try:
+                path, terrain = make_log(case, d)
+                out = os.path.join(d, "fit.json")
+                rc = cli(["identify", path, "--terrain", terrain, "--json", out, "--no-plots",
+                          "--quiet"])
+                fit = json.load(open(out)) if rc == 0 else None
+            except Exception as exc:  # a crash is a result of the benchmark, not its end
+                rc, fit = -1, None
+                case["error"] = f"{type(exc).__name__}: {exc}"
+            seconds = time.perf_counter() - t0
+        if fit is None:
+            ok, kinds = False, [f"exit {rc}"]
+        else:
+            ok, kinds = judge_case(case, fit)
+        rec = dict(case, ok=ok, failures=kinds, seconds=round(seconds, 1),
+                   converged=fit and fit["converged"], adequate=fit and fit["adequate"],
+                   warnings=fit and fit["warnings"],
+                   estimates=fit and {k: v["value"] for k, v in fit["parameters"].items()},
+                   identifiable=fit and {k: v["identifiable"] for k, v in fit["parameters"].items()})
+        with open(args.out, "a") as fh:
+            fh.write(json.dumps(rec) + "\n")
+        print(f"seed {seed}: {'ok  ' if ok else 'FAIL'} {case['channels']:<17} scale "
+              f"{case['scale']:.2f} noise {case['noise']:.3f} meta {case['metadata']!s:<5} "
+              f"{seconds:5.1f} s {'; '.join(kinds)}", flush=True)
+    with open(args.out) as fh:
+        recs = [json.loads(line) for line in fh if line.strip()]
+    n_ok = sum(r["ok"] for r in recs)
+    print(f"success {n_ok}/{len(recs)} = {n_ok / max(len(recs), 1):.0%}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
