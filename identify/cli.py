@@ -9,7 +9,7 @@ from importlib import resources
 
 import numpy as np
 
-from rover_jax.logs import read_log, sidecar_path
+from rover_jax.logs import find_sidecar, read_log
 from rover_jax.params import ParameterError
 
 from . import rovers as rovers_mod
@@ -74,8 +74,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def _rover_in_metadata(path: str) -> str | None:
     """The "rover" a log's sidecar names (as `rover-jax simulate` writes it), if any; a
     sidecar that cannot be read is left for `read_log` to report."""
+    side = find_sidecar(path)
+    if side is None:
+        return None
     try:
-        with open(sidecar_path(path)) as fh:
+        with open(side) as fh:
             meta = json.load(fh)
     except (OSError, ValueError):
         return None

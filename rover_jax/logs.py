@@ -16,12 +16,16 @@ from typing import Any
 
 import numpy as np
 
+from .files import make_ordinary
+
 __all__ = [
     "LogError",
     "Log",
     "read_log",
     "write_log",
     "sidecar_path",
+    "find_sidecar",
+    "si_unit",
     "PLANAR_INPUTS",
     "PLANAR_OUTPUTS",
     "FOUR_WHEEL_INPUTS",
@@ -63,9 +67,16 @@ _ROVERS = {
     "planar": (PLANAR_INPUTS, PLANAR_OUTPUTS),
     "four_wheel": (FOUR_WHEEL_INPUTS, FOUR_WHEEL_OUTPUTS),
 }
+# What an input schedule (`rover-jax simulate --inputs`) must have: the wheel torques. The
+# planar arm torque may be absent (the arm servo then holds psi0), as may the four-wheel
+# steering (then straight ahead); measured columns are not needed at all.
+_SCHEDULE_INPUTS = {
+    "planar": ("torque_f", "torque_r"),
+    "four_wheel": _per_wheel("torque"),
+}
 
 
-def _si_unit(column: str) -> str | None:
+def si_unit(column: str) -> str | None:
     """The SI unit of a known column, None for an unknown one."""
     if column == "t":
         return "s"
@@ -144,8 +155,24 @@ class Log:
 
 
 def sidecar_path(path: str) -> str:
-    """`run1.csv` -> `run1.meta.json` in the same directory."""
+    """`run1.csv` -> `run1.csv.meta.json` in the same directory: named after the whole file
+    name, so that `run1.csv` and `run1.npz` side by side each keep their own metadata."""
+    return os.fspath(path) + ".meta.json"
+
+
+def _legacy_sidecar_path(path: str) -> str:
+    """The name sidecars had before: `run1.csv` -> `run1.meta.json`, shared by every format
+    of the same stem."""
     return os.path.splitext(os.fspath(path))[0] + ".meta.json"
+
+
+def find_sidecar(path: str) -> str | None:
+    """The sidecar that `read_log(path)` reads: `sidecar_path(path)`, else a sidecar of the
+    old name (`run1.meta.json`, as logs written before had), else None."""
+    for side in (sidecar_path(path), _legacy_sidecar_path(path)):
+        if os.path.exists(side):
+            return side
+    return None
 
 
 def _extension(path: str) -> str:
@@ -254,8 +281,8 @@ def _read_parquet(path: str) -> tuple[dict[str, np.ndarray], dict]:
 
 
 def _read_sidecar(path: str) -> dict:
-    side = sidecar_path(path)
-    if not os.path.exists(side):
+    side = find_sidecar(path)
+    if side is None:
         return {}
     try:
         with open(side, encoding="utf-8") as fh:
@@ -277,7 +304,7 @@ def _check_units(path: str, meta: dict, columns: dict) -> None:
         if c not in columns:
             continue
         u = _normalise_unit(unit)
-        want = _si_unit(c)
+        want = si_unit(c)
         if want is None:  # an unknown extra column: ignored, but not silently non-SI
             if u.lower() in _NOT_SI:
                 raise LogError(path, f"is in {unit}; rover-jax logs are SI", column=c)
@@ -286,7 +313,8 @@ def _check_units(path: str, meta: dict, columns: dict) -> None:
             raise LogError(path, f"is in {unit}; rover-jax logs are SI ({want})", column=c)
 
 
-def _validate(path: str, columns: dict[str, np.ndarray], meta: dict, rover: str) -> None:
+def _validate(path: str, columns: dict[str, np.ndarray], meta: dict, rover: str,
+              schedule: bool = False) -> None:
     lengths = {c: a.shape[0] for c, a in columns.items()}
     if not columns:
         raise LogError(path, "no columns")
@@ -318,6 +346,11 @@ def _validate(path: str, columns: dict[str, np.ndarray], meta: dict, rover: str)
                        column="t", row=r + 1)
     _check_units(path, meta, columns)
     inputs, outputs = _ROVERS[rover]
+    if schedule:
+        for c in _SCHEDULE_INPUTS[rover]:
+            if c not in columns:
+                raise LogError(path, "required input column is missing", column=c)
+        return
     required = [c for c in inputs if not (c == "torque_arm" and meta.get("arm_locked"))]
     for c in required:
         if c not in columns:
@@ -328,11 +361,14 @@ def _validate(path: str, columns: dict[str, np.ndarray], meta: dict, rover: str)
                              + ", ".join(outputs))
 
 
-def read_log(path, rover: str = "planar") -> Log:
+def read_log(path, rover: str = "planar", *, schedule: bool = False) -> Log:
     """Read and validate a log (.csv, .npz, .parquet) with its metadata; raises LogError.
 
     rover: "planar" or "four_wheel" (which input columns are required).
-    Metadata: `NAME.meta.json` beside the file; for Parquet also the key-value metadata key
+    schedule: read an input schedule to replay rather than a log to fit: only `t` and the
+    wheel torques are required (no arm torque, steering or measured column).
+    Metadata: `FILE.meta.json` beside the file (`run1.csv.meta.json`; the older
+    `run1.meta.json` if there is no such file); for Parquet also the key-value metadata key
     `rover_jax` (the sidecar, if present, wins key by key).
     """
     if rover not in _ROVERS:
@@ -351,7 +387,7 @@ def read_log(path, rover: str = "planar") -> Log:
     else:
         columns, meta = _read_parquet(path)
     meta = {**meta, **_read_sidecar(path)}
-    _validate(path, columns, meta, rover)
+    _validate(path, columns, meta, rover, schedule)
     return Log(columns=columns, meta=meta, path=path, rover=rover)
 
 
@@ -383,6 +419,7 @@ def _atomic_write(final: str, write, mode: str) -> str:
             write(fh)
             fh.flush()
             os.fsync(fh.fileno())
+        make_ordinary(tmp)
     except BaseException:
         os.unlink(tmp)
         raise
@@ -391,9 +428,10 @@ def _atomic_write(final: str, write, mode: str) -> str:
 
 def write_log(path, columns: dict, meta: dict | None = None) -> None:
     """Write `columns` (name -> 1-D array, equal lengths, finite, `t` required and written
-    first) to `path` as CSV, NPZ or Parquet by extension, with `meta` as `NAME.meta.json`
-    (and, for Parquet, also key-value metadata `rover_jax`). meta None removes a stale
-    sidecar. Atomic; raises LogError on bad columns, leaving nothing behind."""
+    first) to `path` as CSV, NPZ or Parquet by extension, with `meta` as `FILE.meta.json`
+    (`sidecar_path`; for Parquet also key-value metadata `rover_jax`). meta None removes a
+    stale sidecar. Atomic; raises LogError on bad columns, leaving nothing behind. Files get
+    the mode open() would give them (files.ordinary_mode)."""
     path = os.fspath(path)
     ext = _extension(path)
     if not columns:
@@ -470,7 +508,19 @@ def write_log(path, columns: dict, meta: dict | None = None) -> None:
             os.unlink(side)  # stale metadata of a log we are replacing
         os.replace(tmp, path)
         tmp = None
+        _drop_legacy_sidecar(path)
     finally:
         for leftover in (tmp_side, tmp):
             if leftover is not None and os.path.exists(leftover):
                 os.unlink(leftover)
+
+
+def _drop_legacy_sidecar(path: str) -> None:
+    """Remove an old-style sidecar (`run1.meta.json`) that only this log can own: it would
+    otherwise be read as this log's metadata whenever the new one is absent. One that
+    another format of the same stem may own (`run1.npz` beside `run1.csv`) is left alone."""
+    legacy = _legacy_sidecar_path(path)
+    stem = os.path.splitext(os.fspath(path))[0]
+    siblings = [stem + ext for ext in LOG_FORMATS if stem + ext != os.fspath(path)]
+    if os.path.exists(legacy) and not any(os.path.exists(p) for p in siblings):
+        os.unlink(legacy)

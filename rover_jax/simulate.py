@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .cli import UsageError
-from .logs import LOG_FORMATS, PLANAR_INPUTS, PLANAR_OUTPUTS, LogError, _si_unit, read_log, write_log
+from .logs import LOG_FORMATS, PLANAR_INPUTS, PLANAR_OUTPUTS, LogError, read_log, si_unit, write_log
 from .params import PARAM_NAMES, PRESETS, parse_assignments, preset, to_dict
 from .rollout import PLANAR, Inputs, initial_state, rollout
 from .statics import static_equilibrium
@@ -311,7 +311,7 @@ def log_metadata(args, truth, overrides, terrain_spec, dt, substeps, rate, durat
         "scheme": args.scheme,
         "inputs": program,
         **{k: v for k, v in extra.items() if k != "rover"},
-        "units": {c: _si_unit(c) for c in columns},
+        "units": {c: si_unit(c) for c in columns},
     }
 
 

@@ -26,7 +26,7 @@ def test_round_trip(tmp_path, ext):
     cols = _columns()
     path = tmp_path / f"run1{ext}"
     L.write_log(path, cols, META)
-    assert (tmp_path / "run1.meta.json").exists()
+    assert (tmp_path / f"run1{ext}.meta.json").exists()
     log = L.read_log(path)
     assert log.meta == META and log.path == str(path) and len(log) == 50
     assert list(log.columns)[0] == "t" and set(log.columns) == set(cols)
@@ -53,7 +53,7 @@ def test_csv_is_exact_with_17_digits(tmp_path):
 
 def test_parquet_metadata_without_sidecar(tmp_path):
     L.write_log(tmp_path / "a.parquet", _columns(), META)
-    os.unlink(tmp_path / "a.meta.json")
+    os.unlink(tmp_path / "a.parquet.meta.json")
     assert L.read_log(tmp_path / "a.parquet").meta == META
 
 
@@ -221,10 +221,76 @@ def test_failure_mid_write_leaves_no_file(tmp_path, monkeypatch):
     log = L.read_log(path)
     np.testing.assert_array_equal(log.t, old["t"])
     assert log.meta == {"seed": 1}
-    assert sorted(os.listdir(tmp_path)) == ["run.csv", "run.meta.json"]
+    assert sorted(os.listdir(tmp_path)) == ["run.csv", "run.csv.meta.json"]
 
 
 def test_stale_sidecar_removed_when_meta_none(tmp_path):
     L.write_log(tmp_path / "a.npz", _columns(), META)
     L.write_log(tmp_path / "a.npz", _columns())
     assert L.read_log(tmp_path / "a.npz").meta == {}
+
+
+def test_each_format_keeps_its_own_sidecar(tmp_path):
+    L.write_log(tmp_path / "demo.csv", _columns(seed=1), {"made": "csv"})
+    L.write_log(tmp_path / "demo.npz", _columns(seed=2), {"made": "npz"})
+    csv_side, npz_side = tmp_path / "demo.csv.meta.json", tmp_path / "demo.npz.meta.json"
+    assert json.loads(csv_side.read_text()) == {"made": "csv"}
+    assert json.loads(npz_side.read_text()) == {"made": "npz"}
+    assert L.read_log(tmp_path / "demo.csv").meta == {"made": "csv"}
+    assert L.read_log(tmp_path / "demo.npz").meta == {"made": "npz"}
+    assert not (tmp_path / "demo.meta.json").exists()
+
+
+def test_old_sidecar_name_still_read(tmp_path):
+    L.write_log(tmp_path / "old.csv", _columns())
+    (tmp_path / "old.meta.json").write_text(json.dumps({"seed": 9}))
+    assert L.find_sidecar(tmp_path / "old.csv") == str(tmp_path / "old.meta.json")
+    assert L.read_log(tmp_path / "old.csv").meta == {"seed": 9}
+    # The new name wins over the old one.
+    (tmp_path / "old.csv.meta.json").write_text(json.dumps({"seed": 10}))
+    assert L.read_log(tmp_path / "old.csv").meta == {"seed": 10}
+    # Rewriting the log replaces the old-style sidecar that only it can own...
+    L.write_log(tmp_path / "old.csv", _columns(), {"seed": 11})
+    assert not (tmp_path / "old.meta.json").exists()
+    # ...but not one that another format of the same stem may own.
+    L.write_log(tmp_path / "both.npz", _columns())
+    (tmp_path / "both.meta.json").write_text(json.dumps({"seed": 12}))
+    L.write_log(tmp_path / "both.csv", _columns(), {"seed": 13})
+    assert L.read_log(tmp_path / "both.npz").meta == {"seed": 12}
+    assert L.read_log(tmp_path / "both.csv").meta == {"seed": 13}
+
+
+def test_shipped_example_log_has_its_sidecar():
+    from importlib import resources
+
+    data = resources.files("rover_jax") / "data"
+    assert (data / "example_log.csv.meta.json").is_file()
+    log = L.read_log(str(data / "example_log.csv"))
+    assert log.meta["generator"] == "rover-jax simulate" and log.meta["truth"]["K_F"] > 0
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o077, 0o002])
+def test_written_files_have_the_umask_mode(tmp_path, umask):
+    old = os.umask(umask)
+    try:
+        L.write_log(tmp_path / "m.csv", _columns(), META)
+        (tmp_path / "plain").write_text("x")  # what open() gives
+    finally:
+        os.umask(old)
+    want = 0o666 & ~umask
+    assert os.stat(tmp_path / "plain").st_mode & 0o777 == want
+    assert os.stat(tmp_path / "m.csv").st_mode & 0o777 == want
+    assert os.stat(tmp_path / "m.csv.meta.json").st_mode & 0o777 == want
+
+
+def test_schedule_needs_only_the_wheel_torques(tmp_path):
+    t = np.arange(5) * 0.02
+    L.write_log(tmp_path / "s.csv", {"t": t, "torque_f": np.ones(5), "torque_r": 2 * np.ones(5)})
+    with pytest.raises(L.LogError, match="torque_arm"):
+        L.read_log(tmp_path / "s.csv")  # a log to fit needs the arm torque and an output
+    sched = L.read_log(tmp_path / "s.csv", schedule=True)
+    assert list(sched.inputs) == ["torque_f", "torque_r"] and sched.outputs == {}
+    np.testing.assert_array_equal(sched["torque_r"], 2.0)
+    L.write_log(tmp_path / "f.csv", {"t": t, "torque_f": np.ones(5)})
+    with pytest.raises(L.LogError, match="'torque_r'.*missing"):
+        L.read_log(tmp_path / "f.csv", schedule=True)
