@@ -8,6 +8,8 @@ import tempfile
 
 import numpy as np
 
+from rover_jax.files import make_ordinary
+
 from .fit import FitResult
 
 
@@ -57,6 +59,7 @@ def write_json_atomic(path: str, obj: dict) -> None:
     try:
         with os.fdopen(fd, "w") as fh:
             json.dump(obj, fh, indent=2)
+        make_ordinary(tmp)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
