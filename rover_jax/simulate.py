@@ -101,8 +101,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     src = p.add_mutually_exclusive_group()
     src.add_argument("--inputs", metavar="LOG",
                      help="replay the input columns (torque_f, torque_r, torque_arm) of LOG "
-                          "open-loop, zero-order hold between its samples; without torque_arm "
-                          "the arm servo holds psi0")
+                          "open-loop, zero-order hold between its samples; LOG may be a bare "
+                          "schedule of t and the wheel torques; without torque_arm the arm "
+                          "servo holds psi0 (four-wheel: without steer_* columns, straight)")
     src.add_argument("--torque", default=None, metavar="T_F,T_R",
                      help="constant wheel torques [N m] (default 0,0); the arm servo holds psi0 "
                           "(four-wheel: T_FL,T_FR,T_RL,T_RR)")
@@ -362,7 +363,7 @@ def run(args) -> int:
         if args.rate is not None:
             raise UsageError("--rate cannot be combined with --inputs (the log's own sample "
                              "times are used)")
-        log = read_log(args.inputs)
+        log = read_log(args.inputs, schedule=True)
     terrain_spec = args.terrain
     if terrain_spec is None:
         meta_terrain = log.meta.get("terrain") if log is not None else None

@@ -183,3 +183,35 @@ def test_bench_quick_json_keys(tmp_path):
     assert {"open_loop", "numpy_steps_per_s", "compile_s"} <= set(data)
     assert set(data["open_loop"]) == {"float64"} and set(data["open_loop"]["float64"]) == {"1"}
     assert data["open_loop"]["float64"]["1"] > 0 and data["numpy_steps_per_s"] > 0
+
+
+def test_inputs_without_arm_torque_replays_with_the_servo(tmp_path, excited_log):
+    original = read_log(excited_log)
+    cols = {c: v for c, v in original.columns.items() if c != "torque_arm"}
+    from rover_jax.logs import write_log
+
+    no_arm = str(tmp_path / "no_arm.csv")
+    write_log(no_arm, cols, {"terrain": "flat"})
+    out = str(tmp_path / "replay.csv")
+    assert main(["simulate", "--quiet", "--inputs", no_arm, "--out", out]) == 0
+    replay = read_log(out)
+    np.testing.assert_array_equal(replay["torque_f"], original["torque_f"])
+    # The servo holds the arm at psi0 (the excitation moved it), with the holding torque.
+    assert np.max(np.abs(replay["arm"] - np.pi / 4)) < 0.01 < np.max(np.abs(original["arm"] - np.pi / 4))
+    assert np.all(replay["torque_arm"] > 10.0)
+    assert replay.meta["arm_servo"] == {"K": 2000.0, "D": 300.0}
+
+
+def test_inputs_may_be_a_bare_torque_schedule(tmp_path):
+    sched = tmp_path / "schedule.csv"
+    t = np.arange(51) / 50.0
+    sched.write_text("t,torque_f,torque_r\n" + "".join(f"{float(v)!r},5,15\n" for v in t))
+    out = str(tmp_path / "run.csv")
+    assert main(["simulate", "--quiet", "--inputs", str(sched), "--out", out]) == 0
+    run = read_log(out)
+    np.testing.assert_array_equal(run.t, t)
+    np.testing.assert_array_equal(run["torque_r"], 15.0)
+    # The same torques given as constants: the same run.
+    ref = read_log(_sim(tmp_path, "ref.csv", "--torque", "5,15"))
+    for c in PLANAR_OUTPUTS:
+        np.testing.assert_allclose(run[c], ref[c], rtol=0, atol=1e-9 * max(1.0, np.max(np.abs(ref[c]))), err_msg=c)

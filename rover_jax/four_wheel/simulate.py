@@ -89,7 +89,7 @@ def run_four_wheel(args) -> int:
         if args.rate is not None:
             raise UsageError("--rate cannot be combined with --inputs (the log's own sample "
                              "times are used)")
-        log = read_log(args.inputs, rover="four_wheel")
+        log = read_log(args.inputs, rover="four_wheel", schedule=True)
     terrain_spec = args.terrain
     if terrain_spec is None:
         meta_terrain = log.meta.get("terrain") if log is not None else None
@@ -103,7 +103,9 @@ def run_four_wheel(args) -> int:
         t, dts, substeps, n = _replay_schedule(log, args.duration, dt)
         duration = float(t[-1] - t[0])
         rate = None
-        u = np.stack([log.columns[c][:n] for c in INPUTS], axis=1)
+        # A schedule without steering columns drives straight ahead (logs.read_log).
+        u = np.stack([log.columns[c][:n] if c in log.columns else np.zeros(n) for c in INPUTS],
+                     axis=1)
         program = f"replay of {args.inputs}"
     else:
         duration = 10.0 if args.duration is None else float(args.duration)
