@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from .extras import MissingExtra
 from .files import make_ordinary
 
 __all__ = [
@@ -249,8 +250,7 @@ def _import_pyarrow(path):
         import pyarrow as pa
         import pyarrow.parquet as pq
     except ImportError:
-        raise LogError(path, "Parquet needs pyarrow: install the parquet extra "
-                             "(pip install 'rover-jax[parquet]')") from None
+        raise LogError(path, str(MissingExtra("parquet", "a Parquet log"))) from None
     return pa, pq
 
 

@@ -176,7 +176,7 @@ def test_missing_pyarrow_message(tmp_path, monkeypatch):
         return real(name, *a, **k)
 
     monkeypatch.setattr(builtins, "__import__", fake)
-    with pytest.raises(L.LogError, match=r"parquet extra"):
+    with pytest.raises(L.LogError, match=r"parquet extra: pip install .rover-jax\[parquet\]."):
         L.write_log(tmp_path / "a.parquet", _columns())
     assert os.listdir(tmp_path) == []
 
