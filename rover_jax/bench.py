@@ -76,7 +76,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--batches", default=None, metavar="B,B,...",
                    help="override the batch sizes")
     p.add_argument("--dtypes", default=",".join(DTYPES), metavar="D,D",
-                   help="which of float32,float64 to run (default both)")
+                   help="which of float32,float64 to run (default: both)")
     p.add_argument("--json", metavar="FILE", help="write the INTERFACES.md keys as JSON")
     return p
 

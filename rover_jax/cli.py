@@ -39,11 +39,12 @@ class UsageError(ValueError):
 
 
 def _bad_input_errors() -> tuple[type[BaseException], ...]:
+    from .extras import MissingExtra
     from .logs import LogError
     from .params import ParameterError
     from .terrain import TerrainSpecError
 
-    return (UsageError, ParameterError, LogError, TerrainSpecError)
+    return (UsageError, ParameterError, LogError, TerrainSpecError, MissingExtra)
 
 
 def _missing(err: ModuleNotFoundError, name: str) -> bool:
@@ -71,6 +72,35 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {_one_line(message)} (see {self.prog} --help)\n")
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Every option's help ends with its default, unless the help already names it or there
+    is none to show (a flag that is off, an option that is unset or empty)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        default = action.default
+        # `is`, not `in`: 0 == False, and a default of 0 is worth showing.
+        unset = default is None or default is False or default is argparse.SUPPRESS or (
+            isinstance(default, (list, str)) and not default)
+        if "%(default)" in text or "(default" in text or unset:
+            return text
+        if action.option_strings or action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE):
+            return text + " (default: %(default)s)"
+        return text
+
+
+class RawHelpFormatter(HelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """HelpFormatter that prints the description and epilog as written (simulate's
+    excitation program is a table)."""
+
+
+def _with_defaults(parser: argparse.ArgumentParser) -> None:
+    # Set here, for every subcommand, so that no module can forget it; one that asked for a
+    # raw description keeps it.
+    raw = issubclass(parser.formatter_class, argparse.RawDescriptionHelpFormatter)
+    parser.formatter_class = RawHelpFormatter if raw else HelpFormatter
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="rover-jax",
@@ -89,6 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
             sub = subparsers.choices[name]
             if sub.get_default("_run") is None:
                 sub.set_defaults(_run=module.run)
+            _with_defaults(sub)
     return parser
 
 

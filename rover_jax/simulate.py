@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .cli import UsageError
+from .extras import require
 from .logs import LOG_FORMATS, PLANAR_INPUTS, PLANAR_OUTPUTS, LogError, read_log, si_unit, write_log
 from .params import PARAM_NAMES, PRESETS, parse_assignments, preset, to_dict
 from .rollout import PLANAR, Inputs, initial_state, rollout
@@ -78,10 +79,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                "Inputs and t are never noisy.",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--rover", choices=("planar", "four-wheel"), default="planar",
-                   help="rover model (default planar; four-wheel: the general-motion rover of "
+                   help="rover model (default: planar; four-wheel: the general-motion rover of "
                         "MODEL.md 9, open-loop torques and steering, see rover_jax/four_wheel/"
                         "simulate.py for its --excite program)")
-    p.add_argument("--preset", default="paper", help=f"parameter preset ({', '.join(PRESETS)})")
+    p.add_argument("--preset", default="paper", help=f"parameter preset, one of {', '.join(PRESETS)}")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override a parameter (repeatable or comma-separated); names: "
                         + ", ".join(PARAM_NAMES))
@@ -89,15 +90,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help=f"terrain: {TERRAIN_KINDS}; default flat (with --inputs: the log's own "
                         "metadata terrain if it has one)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="simulated time [s] (default 10; with --inputs the log's span)")
+                   help="simulated time [s] (default: 10; with --inputs the log's span)")
     p.add_argument("--dt", type=float, default=1e-3, metavar="S",
-                   help="integration step [s] (default 1e-3)")
+                   help="integration step [s] (default: 1e-3)")
     p.add_argument("--rate", type=float, default=None, metavar="HZ",
-                   help="log sample rate [Hz] (default 100); 1/(rate dt) must be an integer. "
+                   help="log sample rate [Hz] (default: 100); 1/(rate dt) must be an integer. "
                         "Not with --inputs, which logs at the input log's own times")
     p.add_argument("--v0", type=float, default=0.0, metavar="V",
                    help="initial forward speed [m/s] from the static equilibrium, wheels rolling "
-                        "without slip (default 0: at rest)")
+                        "without slip (default: 0, at rest)")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--inputs", metavar="LOG",
                      help="replay the input columns (torque_f, torque_r, torque_arm) of LOG "
@@ -105,7 +106,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                           "schedule of t and the wheel torques; without torque_arm the arm "
                           "servo holds psi0 (four-wheel: without steer_* columns, straight)")
     src.add_argument("--torque", default=None, metavar="T_F,T_R",
-                     help="constant wheel torques [N m] (default 0,0); the arm servo holds psi0 "
+                     help="constant wheel torques [N m] (default: 0,0); the arm servo holds psi0 "
                           "(four-wheel: T_FL,T_FR,T_RL,T_RR)")
     src.add_argument("--excite", action="store_true",
                      help="rich excitation for identification (chirps, steps, arm motion; "
@@ -116,7 +117,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="relative sensor noise (see below; default 0)")
     p.add_argument("--seed", type=int, default=0, help="seed of the noise and the --excite steps")
     p.add_argument("--scheme", choices=("imex", "rk4"), default="imex",
-                   help="integrator (default imex; rk4 needs dt near 1e-5 for stiff tyres)")
+                   help="integrator (default: imex; rk4 needs dt near 1e-5 for stiff tyres)")
     p.add_argument("--out", metavar="FILE", help="log to write: .csv, .parquet or .npz")
     p.add_argument("--json", metavar="FILE", help="write summary numbers as JSON")
     p.add_argument("--plot", metavar="FILE.png", help="write a figure of the main channels")
@@ -247,6 +248,11 @@ def _check_output_paths(args) -> None:
                 raise UsageError(f"{opt} {path}: directory {d} does not exist")
     if args.plot is not None and not args.plot.lower().endswith(".png"):
         raise UsageError(f"--plot {args.plot}: expected a .png file name")
+    # The asked-for outputs' extras, checked before the run rather than after it.
+    if args.plot is not None:
+        require("plot", "--plot")
+    if args.out is not None and args.out.lower().endswith(".parquet"):
+        require("parquet", f"--out {args.out}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -400,10 +406,15 @@ def run(args) -> int:
     chunk = max(1, int(round(CHUNK_SECONDS / per_chunk_s)))
     show = (not args.quiet) and t.size > chunk
 
+    shown = []
+
     def progress(done, total, elapsed):
-        if show:
-            print(f"simulate: {float(t[done - 1] - t[0]):.1f}/{duration:.1f} s simulated "
-                  f"({elapsed:.1f} s)", file=sys.stderr, flush=True)
+        # The last chunk may hold only the final row (the state at t = duration), which
+        # advances no simulated time: its line would repeat the one before.
+        line = f"simulate: {float(t[done - 1] - t[0]):.1f}/{duration:.1f} s simulated"
+        if show and line not in shown:
+            shown.append(line)
+            print(f"{line} ({elapsed:.1f} s)", file=sys.stderr, flush=True)
 
     wall = time.perf_counter()
     rows = run_intervals(params, terrain, state0, t, dts, u, substeps=substeps, scheme=args.scheme, servo=servo, chunk=chunk,

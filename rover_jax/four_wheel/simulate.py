@@ -128,10 +128,15 @@ def run_four_wheel(args) -> int:
     chunk = max(1, int(round(CHUNK_SECONDS / float(np.median(dts)))))
     show = (not args.quiet) and t.size > chunk
 
+    shown = []
+
     def progress(done, total, elapsed):
-        if show:
-            print(f"simulate: {float(t[done - 1] - t[0]):.1f}/{duration:.1f} s simulated "
-                  f"({elapsed:.1f} s)", file=sys.stderr, flush=True)
+        # The last chunk may hold only the final row (the state at t = duration), which
+        # advances no simulated time: its line would repeat the one before.
+        line = f"simulate: {float(t[done - 1] - t[0]):.1f}/{duration:.1f} s simulated"
+        if show and line not in shown:
+            shown.append(line)
+            print(f"{line} ({elapsed:.1f} s)", file=sys.stderr, flush=True)
 
     wall = time.perf_counter()
     rows = run_intervals(params, terrain, state0, t, dts, u, substeps=substeps,
