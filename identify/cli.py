@@ -9,6 +9,7 @@ from importlib import resources
 
 import numpy as np
 
+from rover_jax.extras import figures_wanted
 from rover_jax.logs import find_sidecar, read_log
 from rover_jax.params import ParameterError
 
@@ -36,17 +37,18 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "identify", help="fit suspension and tyre parameters to logs",
         description="Fit model parameters to one or more logs by multiple shooting and "
                     "Levenberg-Marquardt on the autodiff Jacobian; prints estimates with "
-                    "standard errors, 95%% intervals and an identifiability report. "
-                    "With no LOG it fits the example log shipped with the package.")
+                    "standard errors, 95% intervals and an identifiability report. "
+                    "With no LOG it fits the example log shipped with the package (about a "
+                    "minute on a 2-core machine, most of it compiling).")
     p.add_argument("logs", nargs="*", metavar="LOG", help="log files (.csv, .npz, .parquet)")
     p.add_argument("--rover", choices=("planar", "four-wheel"), default=None,
                    help="rover model that made the logs (default: what the logs' metadata "
                         "says, else planar); four-wheel: the general-motion rover of MODEL.md 9")
     p.add_argument("--fit", default=_FIT_DEFAULT,
                    help="comma-separated parameters to fit, by MODEL.md symbol "
-                        f"(default {_FIT_DEFAULT}; four-wheel: "
+                        f"(default: {_FIT_DEFAULT}; four-wheel: "
                         f"{','.join(rovers_mod.FOUR_WHEEL.default_fit)})")
-    p.add_argument("--preset", default="paper", help="parameter preset (default paper)")
+    p.add_argument("--preset", default="paper", help="parameter preset (default: paper)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="fix a parameter that is not fitted (repeatable)")
     p.add_argument("--init", action="append", default=[], metavar="NAME=VALUE",
@@ -54,18 +56,19 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--terrain", default="flat",
                    help="terrain when a log's metadata has none (flat, sine:A,W, iso8608:C,SEED, file:PATH)")
     p.add_argument("--dt", type=float, default=1e-3,
-                   help="integration step of the fit [s] (default 1e-3, L-stable IMEX scheme)")
+                   help="integration step of the fit [s] (default: 1e-3, L-stable IMEX scheme)")
     p.add_argument("--segment", type=float, default=0.5,
-                   help="multiple-shooting segment length [s] (default 0.5)")
+                   help="multiple-shooting segment length [s] (default: 0.5)")
     p.add_argument("--method", default="lm", choices=("lm", "lbfgs"),
                    help="lm: Levenberg-Marquardt (default, 6-11x faster on the example log); "
                         "lbfgs: optax Adam then L-BFGS on the gradient of the same loss")
-    p.add_argument("--max-iter", type=int, default=30)
+    p.add_argument("--max-iter", type=int, default=30, metavar="N",
+                   help="most solver iterations (Levenberg-Marquardt steps) in a fitting stage")
     p.add_argument("--holdout", type=float, default=0.2,
-                   help="fraction at the end of each log held out for validation (default 0.2)")
+                   help="fraction at the end of each log held out for validation (default: 0.2)")
     p.add_argument("--json", metavar="FILE", help="write the result as JSON")
     p.add_argument("--out", default="identify_out", metavar="DIR",
-                   help="folder for the figures (default identify_out)")
+                   help="folder for the figures (default: identify_out)")
     p.add_argument("--no-plots", action="store_true", help="do not write figures")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     return p
@@ -139,6 +142,7 @@ def run(args) -> int:
                 raise UsageError(f"{lg.path}: the four-wheel rover moves in the horizontal "
                                  "plane; its terrain must be flat")
     truth = logs[0].meta.get("truth") if len(logs) == 1 else None
+    draw = figures_wanted(args.no_plots)
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))
     say(f"rover-jax identify: {len(logs)} log(s) of the {rover.name} rover, fitting "
         f"{', '.join(fit)} (compiling the model and its Jacobian first)")
@@ -154,7 +158,7 @@ def run(args) -> int:
     if args.json:
         report.write_json_atomic(args.json, result.as_json())
         outputs.append(args.json)
-    if not args.no_plots:
+    if draw:
         outputs += report.figures(result, args.out)
     if outputs:
         say("wrote " + ", ".join(outputs))

@@ -8,7 +8,9 @@ import tempfile
 
 import numpy as np
 
+from rover_jax.extras import require
 from rover_jax.files import make_ordinary
+from rover_jax.logs import si_unit
 
 from .fit import FitResult
 
@@ -68,7 +70,9 @@ def write_json_atomic(path: str, obj: dict) -> None:
 
 
 def figures(result: FitResult, out_dir: str) -> list[str]:
-    """measured-vs-fitted channels and residuals, one PNG each (written atomically)."""
+    """measured-vs-fitted channels and residuals, one PNG each (written atomically); raises
+    rover_jax.extras.MissingExtra without matplotlib."""
+    require("plot", "identify's figures")
     import matplotlib
 
     matplotlib.use("Agg")
@@ -110,7 +114,8 @@ def figures(result: FitResult, out_dir: str) -> list[str]:
                     ax.plot(tt, pp, "-", lw=1.0, color=colour)
                 else:
                     ax.plot(tt, yy - pp, ".", ms=1.5, color=colour)
-            ax.set_ylabel(c, fontsize=8)
+            unit = si_unit(c)
+            ax.set_ylabel(f"{c} [{unit}]" if unit else c, fontsize=8)
             ax.tick_params(labelsize=7)
         for ax in axes[-1]:
             ax.set_xlabel("t [s]")
