@@ -12,16 +12,18 @@ import time
 import numpy as np
 
 from rover_jax.cli import UsageError
+from rover_jax.extras import figures_wanted, require
 
 
 def _common(p: argparse.ArgumentParser, gains: bool = True) -> None:
     p.add_argument("--rover", choices=("planar", "four-wheel"), default="planar",
-                   help="planar (MODEL.md 1-8, default) or four-wheel (MODEL.md 9: task X, Y, yaw; "
+                   help="planar (MODEL.md 1-8) or four-wheel (MODEL.md 9: task X, Y, yaw; "
                         "four force loops; flat ground of varying friction)")
     p.add_argument("--scenario", default="short",
                    help="scenario preset: short (2 s) or paper (10 s; four-wheel: 8 s, the "
                         "Figs 14-15 crab move); four-wheel also turn (12 s quarter turn)")
-    p.add_argument("--duration", type=float, default=None, metavar="S", help="override the duration")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="simulated time [s] (default: the scenario's)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override nominal rover parameters (MODEL.md symbols)")
     if gains:
@@ -31,6 +33,7 @@ def _common(p: argparse.ArgumentParser, gains: bool = True) -> None:
     p.add_argument("--json", metavar="FILE", help="write the results as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument("--no-cache", action="store_true", help="no persistent compilation cache")
+    p.add_argument("--no-plots", action="store_true", help="do not write figures")
 
 
 def add_parser(subparsers) -> None:
@@ -51,23 +54,37 @@ def add_parser(subparsers) -> None:
                    help="folder for table.txt, table.json and learning_curve.png (default: beside --out)")
     p.set_defaults(_run=run_tune)
 
-    p = subparsers.add_parser("sweep", help="grid of one or two gains, one vmapped batch")
+    from .sweep import AXIS_HELP
+
+    p = subparsers.add_parser("sweep", help="grid of one or two gains, one vmapped batch",
+                              description="Evaluate a grid over one or two gain entries (every "
+                              "grid point on every terrain, one vmapped batch of closed-loop "
+                              "rollouts): a table of the mean objective and failures, the best "
+                              "point, and a heat map (a line plot for one axis). " + AXIS_HELP)
     _common(p)
-    p.add_argument("--x", required=True, metavar="NAME:COORD=LO:HI:N", help="first axis, e.g. K_p:X=50:2000:6")
-    p.add_argument("--y", default=None, metavar="NAME:COORD=LO:HI:N", help="second axis, e.g. K_d:X=5:100:6")
-    p.add_argument("--linear", action="store_true", help="linear spacing (default geometric)")
+    p.add_argument("--x", required=True, metavar="NAME:COORD=LO:HI:N",
+                   help="first axis (table rows), e.g. K_p:X=50:2000:6")
+    p.add_argument("--y", default=None, metavar="NAME:COORD=LO:HI:N",
+                   help="second axis (table columns), e.g. K_d:X=5:100:6")
+    p.add_argument("--linear", action="store_true", help="linear spacing (default: geometric)")
     p.add_argument("--terrains", type=int, default=4, metavar="N", help="terrains per grid point")
     p.add_argument("--plot", default=None, metavar="FILE.png", help="heat map (line plot for one axis)")
     p.set_defaults(_run=run_sweep)
 
-    p = subparsers.add_parser("montecarlo", help="robustness under parameter and terrain uncertainty")
+    p = subparsers.add_parser("montecarlo", help="robustness under parameter and terrain uncertainty",
+                              description="Closed-loop rollouts over sampled rover parameters "
+                              "(--vary) and terrains, in chunks written to --out: a rerun with "
+                              "the same settings and folder resumes where it stopped and ends "
+                              "bit for bit the same. Prints aggregates of the objective and the "
+                              "tracking errors; writes bands.png (quantile bands of the task "
+                              "errors over time) and metrics.png (histograms) into --out.")
     _common(p)
     p.add_argument("--n", type=int, default=256, help="number of samples")
     p.add_argument("--chunk", type=int, default=256, help="samples per chunk (one compiled batch)")
     p.add_argument("--vary", default="", metavar="SPEC",
                    help="NAME=LO:HI (absolute) or NAME=xLO:HI (factor on the nominal), comma-separated")
     p.add_argument("--out", required=True, metavar="DIR", help="chunk folder; rerun to resume")
-    p.add_argument("--max-chunks", type=int, default=None, help="stop after computing this many chunks")
+    p.add_argument("--max-chunks", type=int, default=None, help="stop after computing this many chunks (default: all; rerun to resume)")
     p.add_argument("--level", type=float, default=0.9, help="CVaR level")
     p.set_defaults(_run=run_montecarlo)
 
@@ -104,6 +121,18 @@ def _write_json(path, data) -> None:
             fh.write("\n")
 
 
+def _check_parent(option: str, path: str | None, create: bool = False) -> None:
+    """Stop before the work, not after it, when an output file's folder is missing (or
+    create it: the folder of tune's gains)."""
+    if path is None:
+        return
+    folder = os.path.dirname(os.path.abspath(path))
+    if create:
+        os.makedirs(folder, exist_ok=True)
+    elif not os.path.isdir(folder):
+        raise UsageError(f"{option} {path}: directory {folder} does not exist")
+
+
 def _positive(name, v):
     if v <= 0:
         raise UsageError(f"{name} must be positive, got {v}")
@@ -123,6 +152,9 @@ def run_tune(args) -> int:
     if not 0 < args.level < 1:
         raise UsageError("--level must be in (0, 1)")
     gains0 = gains_io.load_gains(args.init, rover=args.rover)
+    _check_parent("--out", args.out, create=True)
+    _check_parent("--json", args.json)
+    draw = figures_wanted(args.no_plots)
     # training and validation come from different seed streams: held out by construction
     train = scenarios.terrain_batch(scenario.terrain, 2 * args.seed, args.train)
     val = scenarios.terrain_batch(scenario.terrain, 2 * args.seed + 1, args.val)
@@ -153,10 +185,13 @@ def run_tune(args) -> int:
     with open(os.path.join(rep, "table.txt"), "w") as fh:
         fh.write(table + "\n")
     _write_json(os.path.join(rep, "table.json"), {"validation": numbers, "history": res.history})
-    report.learning_curve(os.path.join(rep, "learning_curve.png"), res.history, b, a)
+    written = [args.out, os.path.join(rep, "table.txt"), os.path.join(rep, "table.json")]
+    if draw:
+        written.append(os.path.join(rep, "learning_curve.png"))
+        report.learning_curve(written[-1], res.history, b, a)
     _write_json(args.json, {"validation": numbers, "history": res.history, "wall_s": wall,
                             "gains": gains_io.gains_to_dict(res.gains, meta)})
-    say(f"wrote {args.out}, {rep}/table.txt, {rep}/learning_curve.png")
+    say("wrote " + ", ".join(written + ([args.json] if args.json else [])))
     return 0
 
 
@@ -172,6 +207,11 @@ def run_sweep(args) -> int:
     axes = [parse_axis(args.x, args.linear, args.rover)] + (
         [parse_axis(args.y, args.linear, args.rover)] if args.y else [])
     gains = gains_io.load_gains(args.gains, rover=args.rover)
+    _check_parent("--json", args.json)
+    plot = None if args.no_plots else args.plot
+    if plot is not None:  # the asked-for figure: its extra is checked before the run
+        _check_parent("--plot", plot)
+        require("plot", "--plot")
     terrain = scenarios.terrain_batch(scenario.terrain, args.seed, args.terrains)
     n = int(np.prod([len(a.values) for a in axes])) * args.terrains
     say(f"sweep: {n} rollouts of {scenario.duration} s in one batch")
@@ -181,22 +221,16 @@ def run_sweep(args) -> int:
     J, F = np.atleast_2d(out["mean_objective"]), np.atleast_2d(out["failures"])
     if len(axes) == 1:
         J, F = J.T, F.T
-    xs = axes[0].values
-    ys = axes[1].values if len(axes) > 1 else [None]
-    head = f"{axes[0].label:>12}" + ("" if len(axes) == 1 else "".join(f"{axes[1].label}={y:<9.4g}" for y in ys))
-    print(head if len(axes) > 1 else f"{axes[0].label:>12}{'mean objective':>16}{'failures':>10}")
-    for i, x in enumerate(xs):
+    print(report.sweep_table(axes, J, F))
+    best = ", ".join(f"{k}={v:.4g}" for k, v in out["best"].items())
+    print(f"best: {best}  ({n} rollouts, {wall:.1f} s)")
+    if plot:
         if len(axes) == 1:
-            print(f"{x:>12.4g}{J[i, 0]:>16.4g}{int(F[i, 0]):>10d}")
+            report.sweep_line(plot, axes[0].values, J[:, 0], axes[0].label)
         else:
-            print(f"{x:>12.4g}" + "".join(f"{J[i, j]:>10.4g}{'F' + str(int(F[i, j])) if F[i, j] else '':<4}"
-                                         for j in range(len(ys))))
-    print(f"best: {out['best']}  ({n} rollouts, {wall:.1f} s)")
-    if args.plot:
-        if len(axes) == 1:
-            report.sweep_line(args.plot, xs, J[:, 0], axes[0].label)
-        else:
-            report.heat_map(args.plot, axes[1].values, xs, J, axes[1].label, axes[0].label, F)
+            report.heat_map(plot, axes[1].values, axes[0].values, J, axes[1].label,
+                            axes[0].label, F)
+        say(f"wrote {plot}")
     _write_json(args.json, dict(out, wall_s=wall))
     return 0
 
@@ -212,6 +246,8 @@ def run_montecarlo(args) -> int:
     _positive("--chunk", args.chunk)
     vary = MC.parse_vary(args.vary, args.rover)
     gains = gains_io.load_gains(args.gains, rover=args.rover)
+    _check_parent("--json", args.json)
+    draw = figures_wanted(args.no_plots)
     timing = MC.run_chunks(scenario, gains, params, vary, n=args.n, seed=args.seed,
                            out_dir=args.out, chunk=args.chunk, max_chunks=args.max_chunks,
                            progress=say)
@@ -231,10 +267,20 @@ def run_montecarlo(args) -> int:
     for name, e in s["e_rms"].items():
         if e:
             print(f"  rms error {name}: p50 {e['p50']:.3g}  p95 {e['p95']:.3g}")
-    if res["bands"]:
-        report.bands_figure(os.path.join(args.out, "bands.png"), res["t"], res["bands"], MC.QUANTILES)
-    report.histograms(os.path.join(args.out, "metrics.png"), MC.load(args.out),
-                      ("objective",) + rovers.get(args.rover).headline + ("effort",))
+    rover = rovers.get(args.rover)
+    written = []
+    if draw and res["bands"]:
+        written.append(os.path.join(args.out, "bands.png"))
+        report.bands_figure(written[-1], res["t"], res["bands"], MC.QUANTILES,
+                            units=dict(zip(rover.task, rover.task_units)))
+    if draw:
+        written.append(os.path.join(args.out, "metrics.png"))
+        report.histograms(written[-1], MC.load(args.out),
+                          ("objective",) + rover.terms[:3] + ("effort",))
     _write_json(args.json, {"summary": s, "timing": timing, "quantiles": list(MC.QUANTILES),
                             "t": res["t"], "bands": res["bands"]})
+    if args.json:
+        written.append(args.json)
+    if written:
+        say("wrote " + ", ".join(written))
     return 0

@@ -126,6 +126,10 @@ def run_chunks(scenario: Scenario, gains, nominal, vary: dict, *, n: int, seed: 
             json.dump({"fingerprint": fp, "settings": settings}, fh, indent=1)
         os.replace(manifest + ".tmp", manifest)
     n_chunks = -(-n // chunk)
+    finished = sum(os.path.exists(os.path.join(out_dir, f"chunk_{c:05d}.npz"))
+                   for c in range(n_chunks))
+    if finished and progress:
+        progress(f"resumed from {finished} finished chunk(s) of {n_chunks} in {out_dir}")
     computed = skipped = 0
     t0 = time.perf_counter()
     for c in range(n_chunks):

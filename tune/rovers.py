@@ -6,7 +6,8 @@ brings
 
 - `params`: its parameter module (PARAM_NAMES, preset, from_dict, to_dict,
   parse_assignments), so `--set` and `--vary` take its MODEL.md symbols;
-- `task`: the names of the three controlled task coordinates, `term_task` their names in
+- `task`: the names of the three controlled task coordinates (`task_units` their SI
+  units), `term_task` their names in
   the objective's error terms e_<name>, `headline` the two error terms the Monte Carlo
   histograms show, and `wheels`: the force loops (the length of K_F);
 - `paper_gains(dtype)`, the default gains, and `objective`, the default ObjectiveConfig
@@ -46,6 +47,7 @@ class TuneRover:
     name: str
     params: object
     task: tuple[str, str, str]  # task coordinates (Monte Carlo bands, messages)
+    task_units: tuple[str, str, str]  # their SI units (figure axes)
     term_task: tuple[str, str, str]  # their short names in the objective's terms e_<name>
     wheels: tuple[str, ...]
     headline: tuple[str, str]  # the two error terms Monte Carlo's histograms show
@@ -92,14 +94,15 @@ def _four_wheel_closed_loop(scenario: FourWheelScenario, gains, params, terrain)
 
 
 PLANAR = TuneRover(
-    name="planar", params=planar_params, task=("X", "theta", "z_ee"),
+    name="planar", params=planar_params, task=("X", "theta", "z_ee"), task_units=("m", "rad", "m"),
     term_task=("X", "theta", "z"), wheels=("front", "rear"),
     headline=("e_X", "e_z"),  # pitch is not controllable on level ground (docs/controller.md)
     paper_gains=C.paper_gains, objective=ObjectiveConfig(), scenarios=SCENARIOS,
     closed_loop=_planar_closed_loop)
 
 FOUR_WHEEL = TuneRover(
-    name="four-wheel", params=fw_params, task=("X", "Y", "yaw"), term_task=("X", "Y", "yaw"),
+    name="four-wheel", params=fw_params, task=("X", "Y", "yaw"), task_units=("m", "m", "rad"),
+    term_task=("X", "Y", "yaw"),
     wheels=("fl", "fr", "rl", "rr"), headline=("e_X", "e_Y"), paper_gains=FC.paper_four_wheel_gains,
     # 1 mm, 1 mm and 1 mrad of rms error count as one unit of the objective; a rollout
     # fails beyond 0.5 m or 0.5 rad of error. No arm: the effort is the wheel torques only.

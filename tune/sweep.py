@@ -22,6 +22,7 @@ from . import rovers
 from .batch import DTYPE, broadcast, cast, evaluate
 from .objective import ObjectiveConfig
 
+GAINS = ("M_des", "K_d", "K_p", "K_F")
 
 
 def _coordinates(rover: rovers.TuneRover) -> dict:
@@ -31,6 +32,29 @@ def _coordinates(rover: rovers.TuneRover) -> dict:
     out = {n: i for names in (rover.task, rover.term_task) for i, n in enumerate(names)}
     out.update({w: i for i, w in enumerate(rover.wheels)}, both=-1, all=-1)
     return out
+
+
+def coordinate_names(rover=None, gain: str = "K_p") -> list[str]:
+    """The COORD names an axis of `gain` takes for `rover` (besides an index)."""
+    rover = rovers.get(rover)
+    if gain == "K_F":
+        return list(rover.wheels) + ["both" if len(rover.wheels) == 2 else "all"]
+    return list(dict.fromkeys(rover.task + rover.term_task))
+
+
+def _axis_help() -> str:
+    def names(rover, gain):
+        return ", ".join(coordinate_names(rover, gain))
+
+    return ("An axis is NAME:COORD=LO:HI:N, N values from LO to HI (geometric, or --linear): "
+            "NAME one of M_des, K_d, K_p with COORD the task coordinate of its diagonal entry "
+            f"({names(rovers.PLANAR, 'K_p')}; four-wheel {names(rovers.FOUR_WHEEL, 'K_p')}; "
+            f"or its index 0-2), or K_F with COORD a wheel ({names(rovers.PLANAR, 'K_F')}; "
+            f"four-wheel {names(rovers.FOUR_WHEEL, 'K_F')}; or its index). "
+            "Example: K_p:X=50:2000:6.")
+
+
+AXIS_HELP = _axis_help()
 
 
 class Axis(NamedTuple):
@@ -54,7 +78,7 @@ def parse_axis(text: str, linear: bool = False, rover=None) -> Axis:
     except ValueError:
         raise UsageError(f"sweep axis '{text}': expected NAME:COORD=LO:HI:N (e.g. K_p:X=50:2000:6)") from None
     name = name.strip()
-    if name not in ("M_des", "K_d", "K_p", "K_F"):
+    if name not in GAINS:
         raise UsageError(f"sweep axis '{text}': gain must be M_des, K_d, K_p or K_F")
     coord = coord.strip() or ("both" if name == "K_F" else "X")
     c = coords.get(coord)
@@ -62,7 +86,9 @@ def parse_axis(text: str, linear: bool = False, rover=None) -> Axis:
         try:
             c = int(coord)
         except ValueError:
-            raise UsageError(f"sweep axis '{text}': unknown coordinate '{coord}'") from None
+            raise UsageError(f"sweep axis '{text}': unknown coordinate '{coord}' for {name} "
+                             f"(known: {', '.join(coordinate_names(rover, name))}, or an "
+                             "index)") from None
     if c >= (n_wheels if name == "K_F" else 3) or (c < 0 and name != "K_F"):
         raise UsageError(f"sweep axis '{text}': coordinate {coord} out of range")
     if num < 1 or lo <= 0 and not linear or hi < lo:
