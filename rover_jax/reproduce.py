@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import controller as C
+from .extras import figures_wanted, require
 from . import terrain as terrain_mod
 from . import trajectories as TR
 from .params import paper_params
@@ -101,8 +102,14 @@ def metrics(params, records, stats) -> dict:
     out["torque_saturations"] = {"front": int(stats.torque_saturations[0]),
                                  "rear": int(stats.torque_saturations[1])}
     out["control_periods"] = int(stats.periods)
+    # min and max over every control period (the controller's own accumulators); the median
+    # and max_recorded over the recorded samples only (every record_every-th period), which
+    # is all that cond_B.png can draw: the peak lasts a few periods and falls between them.
     out["cond_B"] = {"min": float(stats.cond_min), "max": float(stats.cond_max),
-                     "median": float(np.median(records["cond_B"]))}
+                     "median": float(np.median(records["cond_B"])),
+                     "max_recorded": float(np.max(records["cond_B"])),
+                     "recorded_every_s": float(records["t"][1] - records["t"][0])
+                     if len(records["t"]) > 1 else None}
     out["min_normal_load_N"] = float(np.min(records["normal_load"]))
     return out
 
@@ -129,14 +136,17 @@ def simulate(duration: float = 10.0, dt: float = 1e-3, record_every: int = 10):
 
 
 def figures(params, results, out_dir: str) -> list[str]:
+    """Figs 8-12 and cond_B.png into out_dir; raises extras.MissingExtra without matplotlib."""
+    require("plot", "the paper's figures")
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rec, _ = results["paper"]
+    rec, stats = results["paper"]
     rec0, _ = results["no_pitch_demand"]
     t = rec["t"]
     paths = []
+    cond_min, cond_max = float(stats.cond_min), float(stats.cond_max)
 
     def save(fig, name):
         path = os.path.join(out_dir, name)
@@ -152,20 +162,25 @@ def figures(params, results, out_dir: str) -> list[str]:
         fig, (ax, ax_e) = plt.subplots(2, 1, figsize=(6.4, 5.2), sharex=True,
                                        gridspec_kw=dict(height_ratios=(2, 1)))
         ax.plot(t, rec["x_d"][:, i], "k--", label="desired")
-        ax.plot(t, rec["x"][:, i], "C0", label="actual")
+        # A wide line under a dashed one: in Fig 9 the two runs' pitch is the same (the
+        # demand is not realised), and a solid line on top hid the other.
+        ax.plot(t, rec["x"][:, i], "C0", lw=2.5, alpha=0.6, zorder=2, label="actual")
         if i == 1:
-            ax.plot(t, rec0["x"][:, i], "C2", lw=0.8, label="actual, no pitch demand")
-            ax.text(0.02, 0.05, f"cond(B) {np.min(rec['cond_B']):.0f}..{np.max(rec['cond_B']):.2g}:"
-                    " tractions cannot realise the pitch moment", transform=ax.transAxes,
-                    fontsize=8, color="C3")
+            ax.plot(t, rec0["x"][:, i], "C2", ls=(0, (4, 2)), lw=1.0, zorder=3,
+                    label="actual, no pitch demand")
+            ax.text(0.98, 0.3, f"cond(B) {cond_min:.0f}..{cond_max:.3g} (every control "
+                    "period): tractions cannot realise the pitch moment",
+                    transform=ax.transAxes, fontsize=8, color="C3", ha="right")
         ax.set_ylabel(f"{TASK_NAMES[i]} [{TASK_UNITS[i]}]")
         ax.set_title(title)
         ax.legend(fontsize=8)
-        ax_e.plot(t, rec["x_d"][:, i] - rec["x"][:, i], "C3", label="error")
+        # Errors are small beside the motions: mm and mrad.
+        scale, unit = 1e3, {"m": "mm", "rad": "mrad"}[TASK_UNITS[i]]
+        ax_e.plot(t, scale * (rec["x_d"][:, i] - rec["x"][:, i]), "C3", label="error")
         if i != 1:
-            ax_e.plot(t, rec0["x_d"][:, i] - rec0["x"][:, i], "C2", lw=0.8,
+            ax_e.plot(t, scale * (rec0["x_d"][:, i] - rec0["x"][:, i]), "C2", lw=0.8,
                       label="error, no pitch demand")
-        ax_e.set_ylabel("error")
+        ax_e.set_ylabel(f"error [{unit}]")
         ax_e.set_xlabel("t [s]")
         ax_e.legend(fontsize=8)
         save(fig, name)
@@ -181,10 +196,14 @@ def figures(params, results, out_dir: str) -> list[str]:
         ax.legend(fontsize=8)
         save(fig, name)
     fig, ax = plt.subplots(figsize=(6.4, 3.2))
-    ax.semilogy(t, rec["cond_B"], "C3")
+    ax.semilogy(t, rec["cond_B"], "C3", label=f"recorded every {t[1] - t[0]:.3g} s"
+                if len(t) > 1 else "recorded")
+    ax.axhline(cond_max, color="k", ls=":", lw=1,
+               label=f"max over every control period: {cond_max:.3g}")
     ax.set_xlabel("t [s]")
     ax.set_ylabel("cond(B)")
     ax.set_title("Conditioning of the traction map B (eq 61)")
+    ax.legend(fontsize=8)
     save(fig, "cond_B.png")
     return paths
 
@@ -277,6 +296,8 @@ def four_wheel_metrics(params, records, stats, dt: float) -> dict:
 
 
 def four_wheel_figures(results, out_dir: str) -> list[str]:
+    """Figs 14-15 and the quarter turn; raises extras.MissingExtra without matplotlib."""
+    require("plot", "the paper's figures")
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -332,15 +353,16 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "reproduce", help="the paper's planar simulations (Figs 8-12): figures and metrics",
         description="Planar simulations of the paper's section 4 with Table 1 and the paper's "
                     "gains: PNG figures and metrics.json in --out.")
-    p.add_argument("--out", default="reproduce_out", help="output directory (default %(default)s)")
-    p.add_argument("--duration", type=float, default=10.0, help="simulated time [s]")
-    p.add_argument("--dt", type=float, default=1e-3, help="control period and step [s]")
-    p.add_argument("--json", default=None, help="also write the metrics to this file")
-    p.add_argument("--no-figures", action="store_true", help="metrics only")
+    p.add_argument("--out", default="reproduce_out", metavar="DIR", help="output directory")
+    p.add_argument("--duration", type=float, default=10.0, metavar="S", help="simulated time [s]")
+    p.add_argument("--dt", type=float, default=1e-3, metavar="S", help="control period and step [s]")
+    p.add_argument("--json", default=None, metavar="FILE", help="also write the metrics to this file")
+    p.add_argument("--no-plots", "--no-figures", dest="no_figures", action="store_true",
+                   help="metrics only, no figures")
     p.add_argument("--no-four-wheel", action="store_true",
                    help="skip the four-wheel manoeuvres (section 5, Figs 14-15)")
     p.add_argument("--four-wheel-duration", type=float, default=12.0,
-                   help="simulated time of the four-wheel manoeuvres [s] (default %(default)s)")
+                   metavar="S", help="simulated time of the four-wheel manoeuvres [s]")
     p.set_defaults(func=run)
     return p
 
@@ -353,6 +375,7 @@ def run(args) -> int:
         print(f"reproduce: --dt must be in (0, duration], got {args.dt}", file=sys.stderr)
         return 2
     jax.config.update("jax_enable_x64", True)
+    draw = figures_wanted(args.no_figures)
     os.makedirs(args.out, exist_ok=True)
     steps = int(round(args.duration / args.dt))
     record_every = max(1, min(10, steps // 100))
@@ -368,7 +391,7 @@ def run(args) -> int:
         "desired": "X: +3 m quintic 0.5-6.5 s; theta: +0.03 rad quintic 2-3 s (0 in "
                    "no_pitch_demand); z_ee: +5 cm from t=0 then +15 cm quintic 3-6 s",
     }
-    if not args.no_figures:
+    if draw:
         report["figures"] = figures(params, results, args.out)
     fw_lines = []
     if not getattr(args, "no_four_wheel", False):
@@ -396,7 +419,7 @@ def run(args) -> int:
                        "1.5 m straight, 90 deg left turn, min radius 2 m (quintic heading in "
                        "arc length), 1.5 m straight, quintic arc length 0.5-10.5 s, yaw = "
                        "heading; both splined at 0.05 s"}
-        if not args.no_figures:
+        if draw:
             fw["figures"] = four_wheel_figures(fw_results, args.out)
         report["four_wheel"] = fw
         for key, m in fw.items():
@@ -424,7 +447,9 @@ def run(args) -> int:
     for line in fw_lines:
         print(line)
     c = report["paper"]["cond_B"]
-    print(f"cond(B): {c['min']:.0f} .. {c['max']:.3g}; outputs in {args.out}")
+    print(f"cond(B): {c['min']:.0f} .. {c['max']:.3g} over every control period (recorded "
+          f"samples, as cond_B.png draws them: up to {c['max_recorded']:.3g}); outputs in "
+          f"{args.out}")
     return 0
 
 
