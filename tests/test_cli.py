@@ -215,3 +215,13 @@ def test_inputs_may_be_a_bare_torque_schedule(tmp_path):
     ref = read_log(_sim(tmp_path, "ref.csv", "--torque", "5,15"))
     for c in PLANAR_OUTPUTS:
         np.testing.assert_allclose(run[c], ref[c], rtol=0, atol=1e-9 * max(1.0, np.max(np.abs(ref[c]))), err_msg=c)
+
+
+def test_progress_lines_are_not_repeated(capsys):
+    # 4 s at 50 Hz: chunks of 2 s, the third holding only the final row.
+    capsys.readouterr()
+    assert main(["simulate", "--duration", "4", "--rate", "50"]) == 0
+    lines = capsys.readouterr().err.strip().splitlines()
+    progress = [ln.split(" (")[0] for ln in lines if "simulated" in ln]
+    assert progress == ["simulate: 2.0/4.0 s simulated", "simulate: 4.0/4.0 s simulated"], lines
+    assert lines[-1].startswith("simulate: 201 rows, 4 s")

@@ -44,11 +44,12 @@ def sweep_table(axes, J, F) -> str:
         rows = [f"{axes[0].label:>{width}}{'mean objective':>16}{'failures':>10}"]
         rows += [f"{x:>{width}.4g}{J[i, 0]:>16.4g}{int(F[i, 0]):>10d}" for i, x in enumerate(xs)]
         return "\n".join(rows)
+    # A cell is a value (10 wide) and, after a space, its failures (F<count>).
     rows = [f"{'':>{width}}  mean objective; columns: {axes[1].label}",
-            f"{axes[0].label:>{width}}" + "".join(f"{y:>10.4g}{'':4}" for y in axes[1].values)]
+            f"{axes[0].label:>{width}}" + "".join(f"{y:>10.4g}{'':5}" for y in axes[1].values)]
     for i, x in enumerate(xs):
         rows.append(f"{x:>{width}.4g}" + "".join(
-            f"{J[i, j]:>10.4g}{'F' + str(int(F[i, j])) if F[i, j] else '':<4}"
+            f"{J[i, j]:>10.4g} {'F' + str(int(F[i, j])) if F[i, j] else '':<4}"
             for j in range(len(axes[1].values))))
     return "\n".join(rows)
 
