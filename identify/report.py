@@ -8,6 +8,10 @@ import tempfile
 
 import numpy as np
 
+from rover_jax.extras import require
+from rover_jax.files import make_ordinary
+from rover_jax.logs import si_unit
+
 from .fit import FitResult
 
 
@@ -63,6 +67,7 @@ def write_json_atomic(path: str, obj: dict) -> None:
     try:
         with os.fdopen(fd, "w") as fh:
             json.dump(obj, fh, indent=2)
+        make_ordinary(tmp)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -71,7 +76,9 @@ def write_json_atomic(path: str, obj: dict) -> None:
 
 
 def figures(result: FitResult, out_dir: str) -> list[str]:
-    """measured-vs-fitted channels and residuals, one PNG each (written atomically)."""
+    """measured-vs-fitted channels and residuals, one PNG each (written atomically); raises
+    rover_jax.extras.MissingExtra without matplotlib."""
+    require("plot", "identify's figures")
     import matplotlib
 
     matplotlib.use("Agg")
@@ -113,7 +120,8 @@ def figures(result: FitResult, out_dir: str) -> list[str]:
                     ax.plot(tt, pp, "-", lw=1.0, color=colour)
                 else:
                     ax.plot(tt, yy - pp, ".", ms=1.5, color=colour)
-            ax.set_ylabel(c, fontsize=8)
+            unit = si_unit(c)
+            ax.set_ylabel(f"{c} [{unit}]" if unit else c, fontsize=8)
             ax.tick_params(labelsize=7)
         for ax in axes[-1]:
             ax.set_xlabel("t [s]")

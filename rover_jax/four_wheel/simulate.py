@@ -89,7 +89,7 @@ def run_four_wheel(args) -> int:
         if args.rate is not None:
             raise UsageError("--rate cannot be combined with --inputs (the log's own sample "
                              "times are used)")
-        log = read_log(args.inputs, rover="four_wheel")
+        log = read_log(args.inputs, rover="four_wheel", schedule=True)
     terrain_spec = args.terrain
     if terrain_spec is None:
         meta_terrain = log.meta.get("terrain") if log is not None else None
@@ -103,7 +103,9 @@ def run_four_wheel(args) -> int:
         t, dts, substeps, n = _replay_schedule(log, args.duration, dt)
         duration = float(t[-1] - t[0])
         rate = None
-        u = np.stack([log.columns[c][:n] for c in INPUTS], axis=1)
+        # A schedule without steering columns drives straight ahead (logs.read_log).
+        u = np.stack([log.columns[c][:n] if c in log.columns else np.zeros(n) for c in INPUTS],
+                     axis=1)
         program = f"replay of {args.inputs}"
     else:
         duration = 10.0 if args.duration is None else float(args.duration)
@@ -126,10 +128,15 @@ def run_four_wheel(args) -> int:
     chunk = max(1, int(round(CHUNK_SECONDS / float(np.median(dts)))))
     show = (not args.quiet) and t.size > chunk
 
+    shown = []
+
     def progress(done, total, elapsed):
-        if show:
-            print(f"simulate: {float(t[done - 1] - t[0]):.1f}/{duration:.1f} s simulated "
-                  f"({elapsed:.1f} s)", file=sys.stderr, flush=True)
+        # The last chunk may hold only the final row (the state at t = duration), which
+        # advances no simulated time: its line would repeat the one before.
+        line = f"simulate: {float(t[done - 1] - t[0]):.1f}/{duration:.1f} s simulated"
+        if show and line not in shown:
+            shown.append(line)
+            print(f"{line} ({elapsed:.1f} s)", file=sys.stderr, flush=True)
 
     wall = time.perf_counter()
     rows = run_intervals(params, terrain, state0, t, dts, u, substeps=substeps,
