@@ -64,9 +64,10 @@ def make_log(case: dict, folder: str) -> tuple[str, str]:
                  str(case["seed"]), "--terrain", terrain, "--set", sets, "--out", program,
                  "--quiet"]) == 0
     lg = read_log(program)
-    cols = {k: np.asarray(v) for k, v in lg.columns.items()}
-    cols["torque_f"] = cols["torque_f"] * case["scale"]
-    cols["torque_r"] = cols["torque_r"] * case["scale"]
+    # The wheel torques scaled; the arm's servo runs again (without torque_arm the replay
+    # servoes it), since the program's arm torques held the arm only on the program's motion.
+    cols = {"t": lg.t, "torque_f": lg.columns["torque_f"] * case["scale"],
+            "torque_r": lg.columns["torque_r"] * case["scale"]}
     scaled = os.path.join(folder, "scaled.csv")
     write_log(scaled, cols, {})
     full = os.path.join(folder, "full.csv")

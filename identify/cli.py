@@ -149,8 +149,8 @@ def run(args) -> int:
     result = fit_logs(logs, fit=fit, preset=args.preset, overrides=overrides, init=init,
                       terrain=args.terrain, dt=args.dt, segment_seconds=args.segment,
                       method=args.method, max_iter=args.max_iter, holdout=args.holdout,
-                      progress=lambda it, cost: say(f"  {it}:" if cost is None else
-                                                    f"    iteration {it}: cost {cost:.6g}"),
+                      progress=lambda it, cost: say(f"    iteration {it}: cost {cost:.6g}"),
+                      stage=lambda text: say(f"  {text}:"),
                       rover=rover)
     from . import report
 

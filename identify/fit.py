@@ -175,6 +175,7 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
              dt: float = 1e-3, segment_seconds: float = 0.5, method: str = "lm",
              max_iter: int = 40, holdout: float = 0.0, noise: dict | None = None,
              scheme: str = "imex", progress: Callable | None = None,
+             stage: Callable | None = None,
              chain_seconds: float = 4.0, rover: "str | RoverID | None" = None,
              channels: tuple[str, ...] | None = None) -> FitResult:
     """Fit `fit` parameters to `logs`; every other parameter stays at preset + overrides.
@@ -182,6 +183,8 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     rover: "planar", "four-wheel" (identify/rovers.py), or None: the rover the logs'
     metadata names (planar if none). fit None: the rover's default list. channels: the
     measured columns compared (default: every column of the logs the rover's model predicts).
+    progress(iteration, cost): after every Levenberg-Marquardt iteration; stage(text): when a
+    stage of the fit begins ("continuation 1/3 ...", "final least squares").
     """
     t_start = time.perf_counter()
     if not jax.config.jax_enable_x64:
@@ -265,9 +268,9 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     upper = np.full(P + N * S, np.inf)
     lower[:P], upper[:P] = -np.log(_BOUND_FACTOR), np.log(_BOUND_FACTOR)
 
-    def say(stage):
-        if progress is not None:
-            progress(stage, None)
+    def say(text):
+        if stage is not None:
+            stage(text)
 
     # 1. Segment states from the measurements, then fitted with the parameters held at their
     # start values (identify/segment_states.py): a fit started at the optimum stays there.

@@ -72,6 +72,11 @@ _REST_SPEED = 0.05
 _VALUE_WINDOW = 0.06
 _SLOPE_WINDOW = 0.15
 _SPIN_WINDOW = 0.03
+# X candidates without a position channel: _X_OFFSETS spread evenly over +-(floor + rate *
+# distance travelled) [m] around the integrated wheel speed.
+_X_OFFSETS = 9
+_X_DRIFT_FLOOR = 0.05
+_X_DRIFT_RATE = 0.05
 
 
 def _integrated_position(log, pos: str, rate: str) -> np.ndarray | None:
@@ -154,8 +159,15 @@ def _planar_guess(log, starts: np.ndarray, params) -> np.ndarray:
         x_run = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(t))])
         base[:, 0] = x_run[starts]
         speeds = [r[starts] for r in rolling]
+    positions = [base[:, 0]]
+    if "x" not in cols:
+        # Without a position the integrated speed drifts (a few percent of slip), and a
+        # segment placed a bump away fits its struts in a wrong minimum: X candidates spread
+        # over the drift the integration may have gathered since the log's start.
+        span = _X_DRIFT_FLOOR + _X_DRIFT_RATE * np.abs(base[:, 0])
+        positions = [base[:, 0] + f * span for f in np.linspace(-1.0, 1.0, _X_OFFSETS)]
     out = []
-    for speed in speeds:
+    for x0, speed in ((x0, sp) for x0 in positions for sp in speeds):
         # Below the slip regularisation speed even a small speed error is a large slip (at
         # 1 cm/s, 20% with v_eps = 5 cm/s); a start that slow is taken as rolling from rest.
         speed = np.where(np.abs(speed) < _REST_SPEED, 0.0, speed)
@@ -168,7 +180,7 @@ def _planar_guess(log, starts: np.ndarray, params) -> np.ndarray:
         for wf in options[0]:
             for wr in options[1]:
                 c = base.copy()
-                c[:, 4], c[:, 8], c[:, 9] = speed, wf, wr
+                c[:, 0], c[:, 4], c[:, 8], c[:, 9] = x0, speed, wf, wr
                 out.append(c)
     return np.array(out)
 

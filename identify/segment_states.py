@@ -43,18 +43,15 @@ def segment_rms(problem, theta, states) -> np.ndarray:
     return _rms(problem, r, np.arange(problem.S))
 
 
-def best_candidates(problem, theta, candidates: np.ndarray, huber_k: float | None = 3.0):
-    """(S, N) the candidate start state (K, S, N) with the lowest robust cost per segment, and
-    that cost; a candidate whose rollout is not finite loses."""
+def candidate_costs(problem, theta, candidates: np.ndarray, huber_k: float | None = 3.0):
+    """(K, S) robust cost of every candidate start state (K, S, N) of every segment; inf where
+    a rollout is not finite. One primal rollout of all segments per candidate."""
     costs = []
     for cand in candidates:
         p, _ = _huber(problem.segment_residuals(theta, cand), huber_k)
         c = 0.5 * np.sum(p * p, axis=1)
         costs.append(np.where(np.isfinite(c), c, np.inf))
-    costs = np.array(costs)
-    pick = np.argmin(costs, axis=0)
-    S = candidates.shape[1]
-    return candidates[pick, np.arange(S)], costs[pick, np.arange(S)]
+    return np.array(costs)
 
 
 def _rms(problem, r, slots):
@@ -170,22 +167,25 @@ def solve_slots(problem, theta, starts, slots, max_iter: int = 15,
 
 def initial_states(problem, theta, candidates: np.ndarray, segments=None, max_iter: int = 15,
                    huber_k: float | None = 3.0, restart_rms: float = 2.0,
-                   states: np.ndarray | None = None) -> StatesFit:
+                   states: np.ndarray | None = None, starts: int = 3) -> StatesFit:
     """Start states of `segments` (default all) with the parameters held: the best of the
     candidate guesses (K, S, N) by robust cost, fitted; a segment still above `restart_rms`
-    [noise std] then from every candidate side by side, the best fit kept. `states` (S, N):
-    the other segments' states (default the first candidate)."""
+    [noise std] then from its `starts` best candidates side by side, the best fit kept.
+    `states` (S, N): the other segments' states (default the first candidate)."""
     S = problem.S
     segs = np.arange(S) if segments is None else np.asarray(segments, int)
-    guess, _ = best_candidates(problem, theta, candidates, huber_k)
+    costs = candidate_costs(problem, theta, candidates, huber_k)  # (K, S)
+    order = np.argsort(costs, axis=0)
     start = np.array(candidates[0] if states is None else states, dtype=float)
-    start[segs] = guess[segs]
+    start[segs] = candidates[order[0, segs], segs]
     fit = fit_segment_states(problem, theta, start, segs, max_iter, huber_k)
     bad = segs[fit.rms[segs] > restart_rms]
     evaluations = fit.iterations
     if bad.size and candidates.shape[0] > 1:
+        n = min(starts, candidates.shape[0])
+        ranked = np.stack([candidates[order[k], np.arange(S)] for k in range(n)])  # (n, S, N)
         multi = fit_segment_states(problem, theta, fit.states, bad, max_iter, huber_k,
-                                   candidates=candidates)
+                                   candidates=ranked)
         evaluations += multi.iterations
         better = bad[multi.rms[bad] < fit.rms[bad]]
         fit.states[better] = multi.states[better]

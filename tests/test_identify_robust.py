@@ -1,0 +1,112 @@
+"""Identification on a log unlike the example's: the front wheel spins out (mu 0.55), x is a
+noisy position (1% of its std, differentiating to metres per second), no speeds, no tyre
+forces, and no metadata unless a test adds it. A start at the truth must stay there, a start
+at the preset must get there, and a wrong model must be called inadequate."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rover_jax.cli import main
+from rover_jax.logs import Log, read_log
+
+from identify.fit import fit_logs
+
+TRUTH = dict(K_F=37000.0, K_R=21000.0, C_F=3700.0, C_R=2000.0, C_x=21000.0, mu=0.55)
+FIT = tuple(TRUTH)
+TERRAIN = "iso8608:C,11"
+CHANNELS = ("x", "z", "pitch", "arm", "omega_f", "omega_r", "susp_f", "susp_r")
+INPUTS = ("t", "torque_f", "torque_r", "torque_arm")
+
+
+@pytest.fixture(scope="module")
+def clean(tmp_path_factory):
+    path = tmp_path_factory.mktemp("robust") / "clean.csv"
+    sets = ",".join(f"{k}={v}" for k, v in TRUTH.items())
+    assert main(["simulate", "--excite", "--duration", "4", "--terrain", TERRAIN, "--set", sets,
+                 "--seed", "21", "--out", str(path), "--quiet"]) == 0
+    lg = read_log(str(path))
+    assert np.max(np.abs(lg.columns["omega_f"])) > 3 * np.max(np.abs(lg.columns["vx"])) / 0.1
+    return lg
+
+
+def _log(clean: Log, level: float, seed: int, stated: bool, noise=None) -> Log:
+    rng = np.random.default_rng(seed)
+    cols = {k: clean.columns[k] for k in INPUTS}
+    std = {}
+    for c in CHANNELS:
+        std[c] = level * float(np.std(clean.columns[c]))
+        n = rng.standard_normal(len(clean.t)) if noise is None else noise(rng, len(clean.t))
+        cols[c] = clean.columns[c] + std[c] * n
+    meta = {"terrain": TERRAIN}
+    if stated:
+        meta["noise_std"] = std
+    return Log(columns=cols, meta=meta, path=f"noise{level}-{seed}")
+
+
+def _z(res):
+    """Estimation error of every parameter in standard deviations of its own interval."""
+    return {n: np.log(res.values[i] / TRUTH[n]) / res.uncertainty.rel_std[i]
+            for i, n in enumerate(res.names)}
+
+
+def _assert_at_the_noise_level(res, clean):
+    z = _z(res)
+    print("\nerrors in std", {k: f"{v:+.2f}" for k, v in z.items()}, res.warnings)
+    for n, v in z.items():
+        assert abs(v) < 3.5, (n, v)
+        assert res.uncertainty.identifiable[list(res.names).index(n)], n
+    # The cost at the optimum is the noise level: every channel's residual RMS is the std of
+    # the noise added to it.
+    for c, r in res.rms.items():
+        sigma = 0.01 * float(np.std(clean.columns[c]))
+        assert 0.9 < r / sigma < 1.1, (c, r, sigma)
+    assert res.converged and res.adequate, res.warnings
+
+
+@pytest.fixture(scope="module")
+def noisy(clean):
+    return _log(clean, 0.01, 5, False)
+
+
+@pytest.fixture(scope="module")
+def from_truth(noisy):
+    return fit_logs([noisy], fit=FIT, init=TRUTH, holdout=0.25)
+
+
+def test_a_start_at_the_truth_stays_there(from_truth, clean):
+    _assert_at_the_noise_level(from_truth, clean)
+
+
+def test_a_start_at_the_truth_stays_there_with_the_noise_stated(clean):
+    _assert_at_the_noise_level(fit_logs([_log(clean, 0.01, 5, True)], fit=FIT, init=TRUTH,
+                                        holdout=0.25), clean)
+
+
+def test_a_noise_free_start_at_the_truth_stays_there(clean):
+    lg = Log(columns={k: clean.columns[k] for k in INPUTS + CHANNELS},
+             meta={"terrain": TERRAIN}, path="clean")
+    res = fit_logs([lg], fit=FIT, init=TRUTH, holdout=0.25)
+    err = {n: res.values[i] / TRUTH[n] - 1.0 for i, n in enumerate(res.names)}
+    print("\nrelative errors", err)
+    assert max(abs(v) for v in err.values()) < 1e-4, err
+
+
+def test_a_start_at_the_preset_finds_the_optimum_of_a_start_at_the_truth(noisy, from_truth):
+    """The preset is 30-40% off every parameter and mu 64% (a saturated front tyre)."""
+    res = fit_logs([noisy], fit=FIT, holdout=0.25)
+    gap = (np.log(res.values / from_truth.values)) / from_truth.uncertainty.rel_std
+    print("\ngap in std", dict(zip(res.names, np.round(gap, 3))))
+    assert np.all(np.abs(gap) < 0.2), gap
+    assert res.converged and res.adequate, res.warnings
+
+
+def test_a_wrong_model_is_called_inadequate(clean):
+    """mu held at the preset's 0.9 where the truth is 0.55: the spin-out cannot be explained,
+    and the fit must say so instead of calling the misfit noise."""
+    res = fit_logs([_log(clean, 0.01, 5, False)], fit=FIT[:-1], overrides={"mu": 0.9},
+                   init={k: TRUTH[k] for k in FIT[:-1]}, holdout=0.25)
+    print("\n", res.warnings)
+    assert not res.adequate
+    assert any("omega_f" in w for w in res.warnings)
