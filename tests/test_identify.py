@@ -93,6 +93,45 @@ def test_intervals_cover_the_truth_over_noise_seeds(logs):
     assert np.all(coverage >= 0.8), dict(zip(FIT, coverage))
 
 
+def _with_coloured_noise(log: Log, level: float, seed: int, phi: float = 0.8) -> Log:
+    """First-order autoregressive noise of std `level` times each channel's std (correlation
+    phi from sample to sample: a sensor low-pass filtered at about a fifth of the sample
+    rate), its std stated in the metadata."""
+    rng = np.random.default_rng(seed)
+    cols = dict(log.columns)
+    noise_std = {}
+    n = len(log.t)
+    for c in PLANAR_OUTPUTS:
+        s = level * float(np.std(cols[c]))
+        e = rng.standard_normal(n) * np.sqrt(1.0 - phi * phi)
+        a = np.empty(n)
+        a[0] = rng.standard_normal()
+        for k in range(1, n):
+            a[k] = phi * a[k - 1] + e[k]
+        noise_std[c] = s
+        cols[c] = cols[c] + s * a
+    return Log(columns=cols, meta={**log.meta, "noise_std": noise_std}, path=f"ar{seed}")
+
+
+@pytest.mark.slow
+def test_intervals_cover_the_truth_with_coloured_noise(logs):
+    """As above with noise correlated over about nine samples (AR(1), phi = 0.8): intervals
+    from white-noise Gauss-Newton would be about 3x too narrow; the sandwich widened by each
+    channel's residual autocorrelation time must still cover in at least 80% of 20 cases."""
+    clean = logs["clean3"]
+    hits = np.zeros(len(FIT))
+    n = 20
+    for seed in range(n):
+        res = fit_logs([_with_coloured_noise(clean, 0.01, 2000 + seed)], fit=FIT, holdout=0.0,
+                       init={k: 1.05 * v for k, v in TRUTH.items()}, max_iter=15)
+        ci = res.uncertainty.ci95
+        hits += [(ci[i, 0] <= TRUTH[nm] <= ci[i, 1]) for i, nm in enumerate(res.names)]
+        assert any("correlated in time" in w for w in res.warnings)
+    coverage = hits / n
+    print("\ncoverage with coloured noise", dict(zip(FIT, coverage)))
+    assert np.all(coverage >= 0.8), dict(zip(FIT, coverage))
+
+
 def test_flags_parameters_the_log_cannot_determine(logs):
     """C_y (cornering stiffness) does not enter the planar model; mu does not matter on a
     log whose tyres never saturate (the first 2.4 s, before the burst)."""
