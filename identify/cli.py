@@ -1,4 +1,4 @@
-"""`rover-jax identify`: fit parameters to logs (INTERFACES.md, command line)."""
+"""`rover-jax identify`: fit parameters to logs (docs/interfaces.md, command line)."""
 
 from __future__ import annotations
 
@@ -43,9 +43,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("logs", nargs="*", metavar="LOG", help="log files (.csv, .npz, .parquet)")
     p.add_argument("--rover", choices=("planar", "four-wheel"), default=None,
                    help="rover model that made the logs (default: what the logs' metadata "
-                        "says, else planar); four-wheel: the general-motion rover of MODEL.md 9")
+                        "says, else planar); four-wheel: the general-motion rover of "
+                        "docs/model.md 9")
     p.add_argument("--fit", default=_FIT_DEFAULT,
-                   help="comma-separated parameters to fit, by MODEL.md symbol "
+                   help="comma-separated parameters to fit, by docs/model.md symbol "
                         f"(default: {_FIT_DEFAULT}; four-wheel: "
                         f"{','.join(rovers_mod.FOUR_WHEEL.default_fit)})")
     p.add_argument("--preset", default="paper", help="parameter preset (default: paper)")

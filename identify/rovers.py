@@ -5,7 +5,7 @@ The fit (data.py, problem.py, fit.py, cli.py, report.py) is written once against
 
 - `rover`: its `rover_jax.rollout.Rover` (step, static reference, measurements, actuator law);
 - `params`: its parameter module (PARAM_NAMES, preset, validate, from_dict, to_dict,
-  parse_assignments), so `--fit`, `--set` and `--init` take its MODEL.md symbols;
+  parse_assignments), so `--fit`, `--set` and `--init` take its docs/model.md symbols;
 - the segment state vector: `state_size` numbers a multiple-shooting segment starts from (the
   states that enter the dynamics), `state_from_vector` / `vector_from_state` to and from the
   model's state, and `continuity_scale` per component;
@@ -16,7 +16,7 @@ The fit (data.py, problem.py, fit.py, cli.py, report.py) is written once against
   log columns the model predicts; a fit compares those a log has), `default_fit`, and `log_kind`
   (what `rover_jax.logs.read_log` and the simulator's metadata "rover" call it).
 
-`PLANAR` (MODEL.md 1-8) and `FOUR_WHEEL` (MODEL.md 9, planar-motion model without load
+`PLANAR` (docs/model.md 1-8) and `FOUR_WHEEL` (docs/model.md 9, planar-motion model without load
 transfer) are the two; `get(name)` accepts "planar", "four-wheel" or "four_wheel".
 """
 
@@ -91,7 +91,7 @@ def _integrated_position(log, pos: str, rate: str) -> np.ndarray | None:
 
 
 # ---------------------------------------------------------------------------------------------
-# Planar rover (MODEL.md 1-8)
+# Planar rover (docs/model.md 1-8)
 
 _PLANAR_STATES = ("x", "z", "pitch", "arm", "vx", "vz", "pitch_rate", "arm_rate",
                   "omega_f", "omega_r")
@@ -202,7 +202,7 @@ PLANAR = RoverID(
 
 
 # ---------------------------------------------------------------------------------------------
-# Four-wheel rover (MODEL.md 9): body in the horizontal plane
+# Four-wheel rover (docs/model.md 9): body in the horizontal plane
 
 _WHEELS = fw_mod.WHEELS
 _FW_STATES = ("x", "y", "yaw", "vx", "vy", "yaw_rate") + tuple(f"omega_{w}" for w in _WHEELS)

@@ -1,6 +1,6 @@
 """A plain NumPy port of the planar model and its IMEX step, one rover at a time.
 
-The benchmark's baseline (INTERFACES.md, Benchmark) and an independent check of the JAX code:
+The benchmark's baseline (docs/interfaces.md, Benchmark) and an independent check of the JAX code:
 `tests/test_numpy_ref.py` holds the two trajectories together to ~1e-9 in float64. It mirrors
 model.py, tyre.py, terrain.py and integrators.py line by line, with the open-loop actuator law
 only (command = (T_F, T_R, tau_arm)).

@@ -2,7 +2,7 @@
 
 A law is a pytree (its gains are differentiable leaves) with `wheel_torques(command, traction)`
 and `arm_torque(command)`. It is evaluated at every stage of the integrator, because a local
-force loop acts far faster than any control period (MODEL.md section 8: with K_F = 200 the
+force loop acts far faster than any control period (docs/model.md section 8: with K_F = 200 the
 loop's rate is near 6e6 1/s). The implicit wheel-spin solve needs the torque to be a
 non-increasing function of the measured traction, which both laws here are.
 """

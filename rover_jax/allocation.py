@@ -1,4 +1,4 @@
-"""Force allocation of the four-wheel rover (paper section 5, MODEL.md section 9).
+"""Force allocation of the four-wheel rover (paper section 5, docs/model.md section 9).
 
 Layer 1 asks for a body wrench w = (F_X, F_Y, M_z) in the body frame; each wheel i at
 (a_i, b_i) from the CoM (a forward, b to the left) can put a planar force f_i = (X_i, Y_i)

@@ -1,4 +1,4 @@
-"""`rover-jax bench`: the performance benchmark of INTERFACES.md (Benchmark section).
+"""`rover-jax bench`: the performance benchmark of docs/interfaces.md (Benchmark section).
 
 Measured in one run, for float32 and float64:
 - compile_s: time to trace and compile the batched open-loop rollout (jit lower + compile);
@@ -77,7 +77,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="override the batch sizes")
     p.add_argument("--dtypes", default=",".join(DTYPES), metavar="D,D",
                    help="which of float32,float64 to run (default: both)")
-    p.add_argument("--json", metavar="FILE", help="write the INTERFACES.md keys as JSON")
+    p.add_argument("--json", metavar="FILE", help="write the docs/interfaces.md keys as JSON")
     return p
 
 

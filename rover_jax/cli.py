@@ -2,7 +2,7 @@
 
 Each subcommand lives in a module exposing `add_parser(subparsers)` and `run(args) -> int`.
 Modules are imported lazily and skipped when they do not exist yet, so the command line
-works while identify / tune / reproduce are still being written. Exit status (INTERFACES.md):
+works while identify / tune / reproduce are still being written. Exit status (docs/interfaces.md):
 0 success, 2 bad input (one line on stderr, no traceback), 1 anything else.
 """
 
@@ -66,7 +66,7 @@ def _load_modules():
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse, but a usage error is one line on stderr (INTERFACES.md), still status 2."""
+    """argparse, but a usage error is one line on stderr (docs/interfaces.md), still status 2."""
 
     def error(self, message):
         self.exit(2, f"{self.prog}: error: {_one_line(message)} (see {self.prog} --help)\n")

@@ -1,4 +1,4 @@
-"""The two-layer controller of MODEL.md section 6 (paper section 3, eq 45-68).
+"""The two-layer controller of docs/model.md section 6 (paper section 3, eq 45-68).
 
 Layer 1, modified multiple impedance control (eq 45-60), computes the actuated generalised
 forces Q_act = (F_X, tau_theta, tau_arm) for the task x~ = (X, theta, z_ee) from the

@@ -1,4 +1,4 @@
-"""The two-layer controller of the four-wheel rover (paper section 5, MODEL.md section 9).
+"""The two-layer controller of the four-wheel rover (paper section 5, docs/model.md section 9).
 
 Layer 1 (eq 59 on the task x~ = (X, Y, yaw)). The body moves in the horizontal plane with a
 constant mass matrix M = diag(m, m, I_z) in world coordinates (four_wheel.model: no Coriolis

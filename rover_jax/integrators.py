@@ -1,6 +1,6 @@
 """Fixed-step integrators for the rover: an L-stable IMEX scheme (default) and classic RK4.
 
-Why IMEX (MODEL.md section 8). The wheel-spin equation J_w w' = T(F_x) - R F_x(w) is stiff:
+Why IMEX (docs/model.md section 8). The wheel-spin equation J_w w' = T(F_x) - R F_x(w) is stiff:
 the tyre alone gives a rate R^2 C_x / (J_w V), 3e3 1/s at 1 m/s and 6e4 1/s at the slip
 regularisation speed, and a local force loop T = K_F (F_des - F_x) multiplies it by
 (K_F + R) / R, to about 6e6 1/s. Explicit RK4 needs dt < 2.8 / rate, i.e. microseconds. All

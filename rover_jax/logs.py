@@ -1,4 +1,4 @@
-"""Logs: tables of time samples in CSV, NPZ or Parquet (INTERFACES.md, Logs).
+"""Logs: tables of time samples in CSV, NPZ or Parquet (docs/interfaces.md, Logs).
 
 `read_log` validates everything a fit relies on and raises `LogError` with one line naming
 the file, the column and/or row and the problem; the command line prints that line and exits
@@ -51,7 +51,7 @@ def _per_wheel(prefix: str) -> tuple[str, ...]:
 
 
 FOUR_WHEEL_INPUTS = _per_wheel("torque") + _per_wheel("steer")
-# z, pitch, roll and the struts only exist with a suspension corner per wheel (MODEL.md 9).
+# z, pitch, roll and the struts only exist with a suspension corner per wheel (docs/model.md 9).
 FOUR_WHEEL_OUTPUTS = (
     ("x", "y", "z", "yaw", "pitch", "roll", "vx", "vy", "vz", "yaw_rate", "pitch_rate",
      "roll_rate")

@@ -1,4 +1,4 @@
-"""Planar rover: kinematics, Lagrangian dynamics and power terms (MODEL.md section 3).
+"""Planar rover: kinematics, Lagrangian dynamics and power terms (docs/model.md section 3).
 
 Generalised coordinates q = (X, Z, theta, psi, phi_F, phi_R), state = (q, qdot), 12 numbers.
 Every point's position is one function of q_b = (X, Z, theta, psi) (`points`); its Jacobian

@@ -1,6 +1,6 @@
-"""Rover parameters as a pytree, the paper preset (MODEL.md section 2) and validation.
+"""Rover parameters as a pytree, the paper preset (docs/model.md section 2) and validation.
 
-Every quantity an identification could fit is an array leaf, named by its MODEL.md symbol.
+Every quantity an identification could fit is an array leaf, named by its docs/model.md symbol.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ class ParameterError(ValueError):
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Params:
-    """Planar rover parameters (SI). Field names are the MODEL.md symbols."""
+    """Planar rover parameters (SI). Field names are the docs/model.md symbols."""
 
     m0: jax.Array  # chassis mass [kg]
     J0: jax.Array  # chassis pitch inertia about its CoM [kg m^2]
@@ -97,7 +97,7 @@ def preset(name: str = "paper", overrides: Mapping[str, float] | None = None,
 
 
 def paper_params(dtype=None, **overrides) -> Params:
-    """The paper preset (Table 1 plus MODEL.md's additions)."""
+    """The paper preset (Table 1 plus the additions of docs/model.md 2)."""
     return preset("paper", overrides, dtype=dtype)
 
 

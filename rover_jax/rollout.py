@@ -104,7 +104,7 @@ def initial_state(params: Params, v0=0.0, dtype=None) -> State:
 
 def measurements(params: Params, ref: StaticRef, terrain: Terrain, law, command, state: State,
                  classic: bool = False, start=None) -> dict:
-    """The measured log channels of INTERFACES.md for a state under a held command (start: the
+    """The measured log channels of docs/interfaces.md for a state under a held command (start: the
     integrator's evaluation at that state, `integrators.StepStart`, whose kinematics are then
     reused)."""
     kin = (model.kinematics(params, ref, terrain, state.q, state.qd) if start is None

@@ -1,4 +1,4 @@
-"""`rover-jax simulate`: run one scenario and write a log (INTERFACES.md, Command line).
+"""`rover-jax simulate`: run one scenario and write a log (docs/interfaces.md, Command line).
 
 Log layout. Row k holds the measured outputs at t_k and the inputs applied from t_k to
 t_{k+1}; the first row is the initial state. Inputs are held constant over each log interval
@@ -34,7 +34,7 @@ from .rollout import PLANAR, Inputs, initial_state, rollout
 from .statics import static_equilibrium
 from .terrain import TERRAIN_KINDS, parse_terrain_spec
 
-# Arm PD servo about the reference angle (MODEL.md has no arm controller for open-loop runs):
+# Arm PD servo about the reference angle (docs/model.md has no arm controller for open-loop runs):
 # tau_arm = tau_hold + K (psi_ref - psi) - D psi'. With the arm's inertia about its joint,
 # about 6.7 kg m^2 for the preset, that is a 17 rad/s, well-damped loop.
 SERVO_K = 2000.0  # [N m / rad]
@@ -80,8 +80,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--rover", choices=("planar", "four-wheel"), default="planar",
                    help="rover model (default: planar; four-wheel: the general-motion rover of "
-                        "MODEL.md 9, open-loop torques and steering, see rover_jax/four_wheel/"
-                        "simulate.py for its --excite program)")
+                        "docs/model.md 9, open-loop torques and steering, see "
+                        "rover_jax/four_wheel/simulate.py for its --excite program)")
     p.add_argument("--preset", default="paper", help=f"parameter preset, one of {', '.join(PRESETS)}")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override a parameter (repeatable or comma-separated); names: "

@@ -1,6 +1,6 @@
 """Static equilibrium on flat ground (paper eq 1-4), solved on the full model.
 
-The equilibrium minimises the potential V(z_c, a) of MODEL.md section 3 with the arm held at
+The equilibrium minimises the potential V(z_c, a) of docs/model.md section 3 with the arm held at
 psi0 and both wheels on the ground: gravity of chassis, arm and wheels plus the two springs,
 whose lengths follow the same strut geometry as the dynamics (l_i = (A_i,z - R_i) / cos a).
 """

@@ -1,4 +1,4 @@
-"""Terrain as data: a height profile on a uniform grid, interpolated C^1 (MODEL.md section 5).
+"""Terrain as data: a height profile on a uniform grid, interpolated C^2 (docs/model.md section 5).
 
 A `Terrain` is a pytree of arrays, so a batch of terrains (same grid length N, a leading
 batch axis on every leaf) goes through `jax.vmap` like any other argument, and `jax.grad`

@@ -1,4 +1,4 @@
-"""Desired task trajectories x~_d(t) = (X_d, theta_d, z_ee,d) as data (MODEL.md section 6).
+"""Desired task trajectories x~_d(t) = (X_d, theta_d, z_ee,d) as data (docs/model.md section 6).
 
 A `Trajectory` is a pytree of arrays: a constant offset plus a sum of primitives, each acting
 on the three task coordinates at once, and an optional sampled curve:

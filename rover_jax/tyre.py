@@ -1,4 +1,4 @@
-"""Dugoff tyre (MODEL.md section 4, paper eq 37-44), regularised at standstill."""
+"""Dugoff tyre (docs/model.md section 4, paper eq 37-44), regularised at standstill."""
 
 from __future__ import annotations
 

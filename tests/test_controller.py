@@ -1,4 +1,4 @@
-"""The two-layer controller (MODEL.md section 6): closed-loop error dynamics on the controller
+"""The two-layer controller (docs/model.md section 6): closed-loop error dynamics on the controller
 model (eq 60), the Lyapunov function (eq 62), settling on the full model, gradients."""
 
 import time

@@ -1,5 +1,5 @@
 """The four-wheel (general motion) rover: physics invariants, closed-form cornering, gradients,
-batching and the integrator's order (MODEL.md section 9; issue 6)."""
+batching and the integrator's order (docs/model.md section 9)."""
 
 from __future__ import annotations
 

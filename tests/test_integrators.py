@@ -1,5 +1,6 @@
 """Integrator accuracy: convergence order of RK4 and the IMEX scheme on a smooth, non-stiff
-run, and the stiff force-loop case of MODEL.md section 8 at the natural 1 ms control period."""
+run, and the stiff force-loop case of docs/model.md section 8 at the natural 1 ms control
+period."""
 
 from __future__ import annotations
 
@@ -123,7 +124,7 @@ def test_coupling_sweeps_converge_the_stage_below_the_step_error(convergence, mo
 
 
 # --------------------------------------------------------------------------------------------
-# The stiff case (MODEL.md section 8): local force loop K_F = 200 on both wheels
+# The stiff case (docs/model.md section 8): local force loop K_F = 200 on both wheels
 
 STIFF_INTERVAL = 1e-3
 STIFF_T = 5.0

@@ -1,4 +1,4 @@
-"""Physics invariants of the planar rover (MODEL.md sections 2-4, 8): static sag, the
+"""Physics invariants of the planar rover (docs/model.md sections 2-4, 8): static sag, the
 paper's mass matrix (eq 21), the mass matrix as the Hessian of an independently written
 kinetic energy, power balance along a rollout, and the Dugoff tyre's properties."""
 
@@ -18,7 +18,7 @@ from _scenarios import FLAT, P, REF, SINE, smooth_torques
 
 
 # --------------------------------------------------------------------------------------------
-# Static equilibrium (eq 1-4; MODEL.md section 3's numbers)
+# Static equilibrium (eq 1-4; docs/model.md section 3's numbers)
 
 
 def test_static_sag_pitch_and_holding_torque_match_spec():
@@ -26,7 +26,7 @@ def test_static_sag_pitch_and_holding_torque_match_spec():
     assert abs(float(sag) - 0.04007) < 1e-5
     assert abs(float(REF.theta0) - (-4.70e-4)) < 1e-6
     assert abs(float(REF.tau_hold) - 26.25) < 0.01
-    # The definition used for the sag is the one of MODEL.md, not the code's helper alone.
+    # The definition used for the sag is the one of docs/model.md, not the code's helper alone.
     unloaded = 0.5 * (P.R_F + P.l_nF + P.R_R + P.l_nR)
     assert float(unloaded - statics.unloaded_height(P)) == 0.0
 
@@ -194,7 +194,7 @@ def test_hand_derived_kinematics_equal_autodiff_of_the_positions():
 
 
 def _positions_independent(p, ref, terrain, qb):
-    """MODEL.md section 3, written out again without the model's code: chassis CoM, arm CoM,
+    """docs/model.md section 3, written out again without the model's code: chassis CoM, arm CoM,
     wheel centres (x, z) and strut lengths, the strut length found by plain fixed-point
     iteration on the true (interpolated) terrain height."""
     X, Z, theta, psi = qb
@@ -263,7 +263,7 @@ def test_mass_matrix_is_hessian_of_independent_kinetic_energy():
 
 
 # --------------------------------------------------------------------------------------------
-# Power balance (MODEL.md section 8): d(T+V)/dt = motors + dampers + tyre slip
+# Power balance (docs/model.md section 8): d(T+V)/dt = motors + dampers + tyre slip
 
 
 def _power_record(params, ref, terrain, law, command, state):
@@ -337,7 +337,7 @@ def test_power_balance_imex():
 
 
 # --------------------------------------------------------------------------------------------
-# Dugoff tyre (MODEL.md section 4)
+# Dugoff tyre (docs/model.md section 4)
 
 
 def test_dugoff_reduction_is_c1_at_lambda_one():

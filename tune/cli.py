@@ -17,15 +17,15 @@ from rover_jax.extras import figures_wanted, require
 
 def _common(p: argparse.ArgumentParser, gains: bool = True) -> None:
     p.add_argument("--rover", choices=("planar", "four-wheel"), default="planar",
-                   help="planar (MODEL.md 1-8) or four-wheel (MODEL.md 9: task X, Y, yaw; "
-                        "four force loops; flat ground of varying friction)")
+                   help="planar (docs/model.md 1-8) or four-wheel (docs/model.md 9: task X, Y, "
+                        "yaw; four force loops; flat ground of varying friction)")
     p.add_argument("--scenario", default="short",
                    help="scenario preset: short (2 s) or paper (10 s; four-wheel: 8 s, the "
                         "Figs 14-15 crab move); four-wheel also turn (12 s quarter turn)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="simulated time [s] (default: the scenario's)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="override nominal rover parameters (MODEL.md symbols)")
+                   help="override nominal rover parameters (docs/model.md symbols)")
     if gains:
         p.add_argument("--gains", default=None, metavar="FILE",
                        help="gains JSON (written by tune); default: the paper's gains")

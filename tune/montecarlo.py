@@ -7,7 +7,7 @@ in. Every chunk is evaluated at the full chunk size (the last one is padded), so
 chunk runs the same compiled function and sample i always sits in the same lane: a rerun,
 a resumed run and an uninterrupted run give the same bits.
 
---vary syntax (comma-separated, names are the rover's parameters, MODEL.md symbols):
+--vary syntax (comma-separated, names are the rover's parameters, docs/model.md symbols):
     NAME=LO:HI      absolute: uniform in [LO, HI]                 e.g. mu=0.6:0.9
     NAME=xLO:HI     relative: nominal times a uniform factor      e.g. K_F=x0.8:1.2
 Derived values (J_wF = m_w R_F^2 / 2, ...) are not recomputed when their inputs vary; vary

@@ -5,7 +5,7 @@ tuning.py, sweep.py, montecarlo.py, cli.py) are written once against `TuneRover`
 brings
 
 - `params`: its parameter module (PARAM_NAMES, preset, from_dict, to_dict,
-  parse_assignments), so `--set` and `--vary` take its MODEL.md symbols;
+  parse_assignments), so `--set` and `--vary` take its docs/model.md symbols;
 - `task`: the names of the three controlled task coordinates (`task_units` their SI
   units), `term_task` their names in
   the objective's error terms e_<name>, `headline` the two error terms the Monte Carlo
@@ -18,7 +18,7 @@ brings
   torque_saturations, periods and whose records carry x, x_d, torque, normal_load (and
   tau_arm where there is an arm).
 
-`PLANAR` (MODEL.md 1-8) and `FOUR_WHEEL` (MODEL.md 9: body in the horizontal plane, four
+`PLANAR` (docs/model.md 1-8) and `FOUR_WHEEL` (docs/model.md 9: body in the horizontal plane, four
 steered wheels, flat ground whose friction scale varies) are the two.
 """
 

@@ -125,7 +125,7 @@ class Scenario:
 
 @dataclasses.dataclass(frozen=True)
 class FourWheelScenario:
-    """The four-wheel rover (MODEL.md 9) from rest at the origin: quintic moves of X by
+    """The four-wheel rover (docs/model.md 9) from rest at the origin: quintic moves of X by
     move_X and Y by move_Y [m] over [t0, t0 + move_time] with yaw held at 0 (path "crab", the
     paper's Figs 14-15 manoeuvre scaled), or along `rover_jax.four_wheel_control.quarter_turn`
     (path "turn": straight, 90-degree left turn of minimum radius turn_radius, straight; yaw

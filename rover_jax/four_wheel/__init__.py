@@ -1,4 +1,4 @@
-"""The general-motion rover (MODEL.md section 9, paper section 5): four driven and steered
+"""The general-motion rover (docs/model.md section 9, paper section 5): four driven and steered
 wheels, body in the horizontal plane.
 
 API (wheel order fl, fr, rl, rr everywhere):

@@ -1,4 +1,4 @@
-"""Four-wheel rover in the horizontal plane (MODEL.md section 9, paper eq 37-44).
+"""Four-wheel rover in the horizontal plane (docs/model.md section 9, paper eq 37-44).
 
 Generalised coordinates q = (X, Y, yaw, phi_fl, phi_fr, phi_rl, phi_rr): CoM position and
 heading in the world frame, absolute wheel spin angles. State = (q, qd, acc): qd their rates,

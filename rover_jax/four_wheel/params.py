@@ -1,4 +1,4 @@
-"""Four-wheel rover parameters (MODEL.md section 9), a preset and validation.
+"""Four-wheel rover parameters (docs/model.md section 9), a preset and validation.
 
 The paper (section 5) simulates the general-motion rover "with the specifications of Table 1,
 without the arm" but gives none of the four-wheel quantities, so the preset `paper` derives
@@ -17,7 +17,7 @@ them from the planar preset (rover_jax/params.py) and says where each comes from
 - tau_lt = 0.05 s: lag of the load transfer behind the body acceleration (section "Normal
   loads" of model.py); a body-roll/pitch time scale, not in the paper.
 
-Every quantity a fit may change is an array leaf named by its MODEL.md symbol, so
+Every quantity a fit may change is an array leaf named by its docs/model.md symbol, so
 `--set C_y=8000` and `identify --fit C_y` use the same names as the planar rover.
 """
 

@@ -18,7 +18,7 @@ from .model import WHEELS, FourWheelRef, FourWheelState
 from .params import FourWheelParams
 
 # The measured outputs this planar-motion model produces (the log schema's z, pitch, roll and
-# struts belong to the suspended variant, MODEL.md 9, which is not built).
+# struts belong to the suspended variant, docs/model.md 9, which is not built).
 OUTPUTS: tuple[str, ...] = (
     ("x", "y", "yaw", "vx", "vy", "yaw_rate")
     + tuple(f"omega_{w}" for w in WHEELS) + tuple(f"fx_{w}" for w in WHEELS)
@@ -43,7 +43,7 @@ def initial_state(params: FourWheelParams, v0=0.0, dtype=None, yaw=0.0) -> FourW
 def measurements(params: FourWheelParams, ref: FourWheelRef, terrain: Terrain, law, command,
                  state: FourWheelState, classic: bool = False, load_transfer: bool = False
                  ) -> dict:
-    """The four-wheel log channels of INTERFACES.md for a state under a held command.
+    """The four-wheel log channels of docs/interfaces.md for a state under a held command.
     fx_i, fy_i: wheel-frame longitudinal and lateral tyre forces (eq 40); vx, vy: world
     rates of x, y."""
     f = model.evaluate(params, ref, terrain, law, command, state, load_transfer, classic)
