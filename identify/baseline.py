@@ -1,4 +1,4 @@
-"""The finite-difference baseline of the benchmark (issue 4): the fit of `identify.fit.fit_logs`
+"""The finite-difference baseline of the benchmark: the fit of `identify.fit.fit_logs`
 solved by `scipy.optimize.least_squares` (method 'trf', jac='2-point') instead of
 Levenberg-Marquardt on the autodiff Jacobian.
 

@@ -51,8 +51,8 @@ _COUPLING_SWEEPS = 2
 _SWEEP_ITERATIONS = 6
 # Stages 2-3 are traced once (a scan) but unrolled when lowered: XLA on CPU then fuses across
 # them instead of copying the loop carry (the Kinematics pytree) every iteration. Measured on
-# the 2-core machine: a batch-4096 float32 open-loop rollout ran 1.7x faster (1.24x in
-# session 23), and a reverse-mode gradient (batch 8, 50 steps, float64) 1.44x faster.
+# the 2-core machine: a batch-4096 float32 open-loop rollout ran 1.7x faster, and a
+# reverse-mode gradient (batch 8, 50 steps, float64) 1.44x faster.
 # Forward-mode Jacobians are the exception: the identification's (16 tangents over the
 # segments of a 6 s log, float64) compiled in 6.5 s against 8.6 s and ran in 0.385 s against
 # 0.413 s with the stages as a loop, so identification uses `ROLLED_STAGES` (an earlier

@@ -1,4 +1,4 @@
-"""`identify` on the four-wheel rover: C_y from a cornering log (issue 6), the CLI, bad input.
+"""`identify` on the four-wheel rover: C_y from a cornering log, the CLI, bad input.
 
 Logs come from `rover-jax simulate --rover four-wheel --excite` (torque steps, a burst past
 the friction limit, a steering sweep: cornering with side slip), with C_x, C_y and mu

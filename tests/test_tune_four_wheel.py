@@ -1,4 +1,4 @@
-"""tune and montecarlo take --rover four-wheel (issue 6): the same batch, objective, tuning
+"""tune and montecarlo take --rover four-wheel: the same batch, objective, tuning
 and chunked Monte Carlo machinery as the planar rover, on the four-wheel closed loop.
 
 One gradient compilation (training batch 4) and one forward compilation (batch 4) serve
