@@ -64,8 +64,9 @@ os.environ["JUPYTER_PATH"] = os.pathsep.join(
 # keeps its place after them.
 _LONGEST_FIRST = ("test_notebook_02.py", "test_identify_robust.py", "test_identify.py",
                   "test_gradients.py", "test_integrators.py", "test_tune.py",
-                  "test_four_wheel.py", "test_batching.py", "test_controller.py", "test_identify_baseline.py",
-                  "test_tune_four_wheel.py", "test_controller4.py", "test_physics.py")
+                  "test_four_wheel.py", "test_batching.py", "test_controller.py",
+                  "test_identify_baseline.py", "test_tune_four_wheel.py", "test_controller4.py",
+                  "test_physics.py")
 
 
 def pytest_collection_modifyitems(session, config, items):
