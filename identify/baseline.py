@@ -87,12 +87,8 @@ class _Stopped(Exception):
 
 
 def _problem_of(fn, depth: int = 3):
-    """(the `Problem` behind one of fit_logs' residual-and-Jacobian functions, whether it is a
-    states-only sub-problem): found through the closures (the Huber wrapper closes over the
-    plain function) or, for `identify.problem.StatesOnly`, through the bound method."""
-    owner = getattr(fn, "__self__", None)
-    if owner is not None and hasattr(owner, "pb"):
-        return owner.pb, True
+    """(the `Problem` behind one of fit_logs' residual-and-Jacobian functions, False): found
+    through the closures (the Huber wrapper closes over the plain function)."""
     for cell in getattr(fn, "__closure__", None) or ():
         try:
             obj = cell.cell_contents

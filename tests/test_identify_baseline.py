@@ -19,7 +19,6 @@ from rover_jax.logs import read_log
 
 from identify.baseline import fit_logs_scipy, jacobian_sparsity
 from identify.fit import fit_logs
-from identify.problem import StatesOnly
 
 TRUTH = dict(K_F=20500.0, K_R=21000.0, C_F=2050.0, C_R=4100.0, C_x=22000.0, mu=0.65)
 FIT = ("K_F", "C_x")
@@ -60,34 +59,36 @@ def test_sparsity_pattern_covers_the_jacobian(ours):
     assert pattern.mean() < 0.5  # and is sparse: the point of the exercise
 
 
-def test_states_only_fit_sees_the_full_problem_rows(ours):
-    """`StatesOnly` (the restart and validation refits) evaluates a few segments in the slots
-    of the residual program: its residual must be the full problem's rows of those segments
-    and their continuity links, and its forward-difference Jacobian the autodiff columns of
-    their states."""
+def test_slot_rollouts_are_the_full_problem_rows_and_their_jacobians(ours):
+    """The states-only solves (identify/segment_states.py) roll out any segments from any
+    start states in the slots of the compiled programs: a slot's residual must be the full
+    problem's data rows of its segment, and its Jacobian, by forward differences for a few
+    slots and by the tangent program for many, the autodiff columns of that segment's
+    states."""
     p = ours.problem
-    p.continuity_weight = 1.0
-    segs = np.array([1, 3])
     x = ours.x.copy()
     x[p.P + p.N * 3:p.P + p.N * 4] *= 1.01  # away from the optimum: a non-trivial residual
-    sub = StatesOnly(p, x, segs)
-    r_sub, J_sub = sub.residual_and_jacobian(sub.x0)
-    r, J = p.residual_and_jacobian(x[:p.P], x[p.P:].reshape(p.S, -1))
+    theta, states = x[:p.P], x[p.P:].reshape(p.S, -1)
+    r, J = p.residual_and_jacobian(theta, states)
     per = p.seg.mask[0].size
-    rows = np.concatenate([np.arange(s * per, (s + 1) * per) for s in segs]
-                          + [p.data_rows() + p.N * k + np.arange(p.N) for k in sub.links])
-    cols = np.concatenate([p.P + p.N * s + np.arange(p.N) for s in segs])
-    assert len(sub.links) >= 2  # segment 3's link in and out at least
-    np.testing.assert_allclose(r_sub, r[rows], rtol=1e-10, atol=1e-10)
-    np.testing.assert_allclose(sub.residual(sub.x0), r_sub, rtol=0, atol=0)
-    J_ad = J[np.ix_(rows, cols)]
-    scale = np.abs(J_ad).max(axis=0)
-    assert np.all(scale > 0)
-    # Forward differences: 5e-7 of a column's largest entry at worst here; a slot holding the
-    # wrong segment or state would be off by O(1).
-    assert np.all(np.abs(J_sub - J_ad).max(axis=0) <= 1e-5 * scale), \
-        np.abs(J_sub - J_ad).max(axis=0) / scale
-    np.testing.assert_array_equal(sub.full(sub.x0), x)
+    few = np.array([3, 1, 3])  # segment 3 twice: two candidates side by side
+    many = np.arange(p.S)[::-1]
+    for slots in (few, many):
+        r_s, J_s = p.slot_residuals(theta, states[slots], slots, jacobian=True)
+        # (the tangent program's primal equals the residual program's to rounding)
+        np.testing.assert_allclose(p.slot_residuals(theta, states[slots], slots), r_s,
+                                   rtol=1e-9, atol=1e-9)
+        for m, s in enumerate(slots):
+            rows = np.arange(s * per, (s + 1) * per)
+            cols = p.P + p.N * s + np.arange(p.N)
+            np.testing.assert_allclose(r_s[m], r[rows], rtol=1e-10, atol=1e-10)
+            J_ad = J[np.ix_(rows, cols)]
+            scale = np.abs(J_ad).max(axis=0)
+            assert np.all(scale > 0)
+            # Forward differences: 5e-7 of a column's largest entry at worst here; a slot
+            # holding the wrong segment or state would be off by O(1).
+            assert np.all(np.abs(J_s[m] - J_ad).max(axis=0) <= 1e-5 * scale), (
+                slots is few, np.abs(J_s[m] - J_ad).max(axis=0) / scale)
 
 
 def test_our_optimum_is_the_optimum_of_the_fd_problem(ours):
