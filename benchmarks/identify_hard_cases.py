@@ -112,7 +112,11 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, default=40, help="number of cases")
     ap.add_argument("--first-seed", type=int, default=7000)
     ap.add_argument("--out", default="hard_cases.jsonl", help="JSON lines, one per case")
+    ap.add_argument("--summary", action="store_true", help="only summarise --out")
     args = ap.parse_args(argv)
+    if args.summary:
+        summary(args.out)
+        return 0
     from rover_jax.cli import main as cli
 
     done = set()
@@ -149,11 +153,49 @@ def main(argv=None) -> int:
         print(f"seed {seed}: {'ok  ' if ok else 'FAIL'} {case['channels']:<17} scale "
               f"{case['scale']:.2f} noise {case['noise']:.3f} meta {case['metadata']!s:<5} "
               f"{seconds:5.1f} s {'; '.join(kinds)}", flush=True)
-    with open(args.out) as fh:
-        recs = [json.loads(line) for line in fh if line.strip()]
-    n_ok = sum(r["ok"] for r in recs)
-    print(f"success {n_ok}/{len(recs)} = {n_ok / max(len(recs), 1):.0%}")
+    summary(args.out)
     return 0
+
+
+def summary(path: str) -> None:
+    """Success rate, failures by kind and by channel set, and per-parameter interval coverage.
+
+    With six parameters, 95% intervals that are exactly calibrated and independent all cover
+    the truth in only 0.95^6 = 74% of cases, so the per-parameter coverage is the figure to
+    hold against 95%; the success rate asks more than calibration gives."""
+    with open(path) as fh:
+        recs = [json.loads(line) for line in fh if line.strip()]
+    n = len(recs)
+    n_ok = sum(r["ok"] for r in recs)
+    print(f"success {n_ok}/{n} = {n_ok / max(n, 1):.0%}")
+    kinds: dict = {}
+    for r in recs:
+        for k in r["failures"]:
+            kind = ("estimate outside tolerance" if " off " in k
+                    else k.split(" ", 1)[1] if " " in k else k)
+            kinds[kind] = kinds.get(kind, 0) + 1
+    print("failures by kind:", ", ".join(f"{k} {v}" for k, v in sorted(kinds.items())) or "none")
+    for cs in CHANNEL_SETS:
+        sub = [r for r in recs if r["channels"] == cs]
+        if sub:
+            print(f"  {cs:<17} {sum(r['ok'] for r in sub)}/{len(sub)}, adequate "
+                  f"{sum(bool(r['adequate']) for r in sub)}, converged "
+                  f"{sum(bool(r['converged']) for r in sub)}")
+    fitted = [r for r in recs if r["estimates"]]
+    within = sum(all(r["identifiable"][k] is False or abs(v / r["truth"][k] - 1) <= TOLERANCE[k]
+                     for k, v in r["estimates"].items()) for r in fitted)
+    print(f"every identifiable estimate within tolerance: {within}/{n}")
+    cover = {k: [0, 0] for k in TOLERANCE}
+    for r in fitted:
+        for k in TOLERANCE:
+            if r["identifiable"][k]:
+                cover[k][1] += 1
+                cover[k][0] += not any(f == f"{k} interval misses" for f in r["failures"])
+    print("95% interval coverage per parameter:",
+          ", ".join(f"{k} {a}/{b}" for k, (a, b) in cover.items()))
+    adequate_wrong = sum(bool(r["converged"]) and not r["ok"] and bool(r["adequate"]) for r in recs)
+    print(f"adequate but failed: {adequate_wrong}; converged far above the noise: "
+          f"{kinds.get('far above the noise', 0)}")
 
 
 if __name__ == "__main__":
