@@ -40,7 +40,7 @@ from .problem import Problem
 from .rovers import RoverID
 from .segment_states import initial_states, segment_rms
 from .signals import autocorrelation, difference_noise, integrated_autocorrelation_time
-from .solvers import column_floor, levenberg_marquardt, optax_then_lbfgs
+from .solvers import column_floor, huber_residuals, levenberg_marquardt, optax_then_lbfgs
 from .uncertainty import Uncertainty, gauss_newton_uncertainty
 from .verdict import Verdict, judge
 
@@ -444,16 +444,11 @@ def _sample_noise(logs, channels) -> dict:
 
 
 def _huber(rj, res, k):
-    """Wraps (x -> (r, J), x -> r) into (x -> (phi(r), phi'(r) J), x -> phi(r)) with
-    phi(r) = r for |r| <= k and sign(r) sqrt(k (2|r| - k)) beyond (C^1 at k): least squares
-    on phi(r) minimises the Huber loss of r, and Gauss-Newton on it is iteratively reweighted
-    least squares."""
+    """Wraps (x -> (r, J), x -> r) into (x -> (phi(r), phi'(r) J), x -> phi(r)), phi the
+    Huber transform of the residuals (identify/solvers.py `huber_residuals`)."""
 
     def phi(r):
-        a = np.abs(r)
-        big = a > k
-        s = np.sqrt(k * (2.0 * np.maximum(a, k) - k))
-        return np.where(big, np.sign(r) * s, r), np.where(big, k / s, 1.0)
+        return huber_residuals(r, k)
 
     def f(x):
         r, J = rj(x)  # a fresh J: scaled in place

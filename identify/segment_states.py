@@ -20,21 +20,14 @@ import dataclasses
 
 import numpy as np
 
+from .solvers import huber_residuals
+
 
 @dataclasses.dataclass
 class StatesFit:
     states: np.ndarray  # (S, N) all segments, the fitted ones replaced
     rms: np.ndarray  # (S,) data RMS [noise std] of every segment at `states`
     iterations: int  # Jacobian evaluations
-
-
-def _huber(r, k):
-    if k is None:
-        return r, np.ones_like(r)
-    a = np.abs(r)
-    s = np.sqrt(k * (2.0 * np.maximum(a, k) - k))
-    big = a > k
-    return np.where(big, np.sign(r) * s, r), np.where(big, k / s, 1.0)
 
 
 def segment_rms(problem, theta, states) -> np.ndarray:
@@ -48,7 +41,7 @@ def candidate_costs(problem, theta, candidates: np.ndarray, huber_k: float | Non
     a rollout is not finite. One primal rollout of all segments per candidate."""
     costs = []
     for cand in candidates:
-        p, _ = _huber(problem.segment_residuals(theta, cand), huber_k)
+        p, _ = huber_residuals(problem.segment_residuals(theta, cand), huber_k)
         c = 0.5 * np.sum(p * p, axis=1)
         costs.append(np.where(np.isfinite(c), c, np.inf))
     return np.array(costs)
@@ -82,8 +75,9 @@ def fit_segment_states(problem, theta, states, segments=None, max_iter: int = 15
         if not rms[m] >= rms_all[s]:  # also where rms_all is still NaN
             rms_all[s] = rms[m]
             states[s] = fitted[m]
-    rms_out = segment_rms(problem, theta, states) if segments is None else None
-    if rms_out is None:
+    if segments is None:
+        rms_out = segment_rms(problem, theta, states)
+    else:  # NaN for the segments not fitted
         rms_out = np.full(S, np.nan)
         rms_out[segs] = rms_all[segs]
     return StatesFit(states=states, rms=rms_out, iterations=evaluations)
@@ -106,11 +100,11 @@ def solve_slots(problem, theta, starts, slots, max_iter: int = 15,
 
     def evaluate(st):
         r, Js = problem.slot_residuals(theta, st, slots, jacobian=True)
-        p, d = _huber(r, huber_k)
+        p, d = huber_residuals(r, huber_k)
         return p, Js * d[..., None]
 
     def cost_of(st):
-        p, _ = _huber(problem.slot_residuals(theta, st, slots), huber_k)
+        p, _ = huber_residuals(problem.slot_residuals(theta, st, slots), huber_k)
         c = 0.5 * np.sum(p * p, axis=1)
         return np.where(np.isfinite(c), c, np.inf)
 

@@ -38,6 +38,18 @@ def _restrict(r, J, rows, free):
     return (r if rows is None else r[rows]), restrict(J, rows, free)
 
 
+def huber_residuals(r, k):
+    """(phi(r), phi'(r)) with phi(r) = r for |r| <= k and sign(r) sqrt(k (2|r| - k)) beyond
+    (C^1 at k): least squares on phi(r) minimises the Huber loss of r, and Gauss-Newton on it
+    (J scaled by phi'(r)) is iteratively reweighted least squares. k None: r itself."""
+    if k is None:
+        return r, np.ones_like(r)
+    a = np.abs(r)
+    s = np.sqrt(k * (2.0 * np.maximum(a, k) - k))
+    big = a > k
+    return np.where(big, np.sign(r) * s, r), np.where(big, k / s, 1.0)
+
+
 def column_floor(d):
     """The squared column norms d (the Gram matrix's diagonal) floored at 1e-12 of the largest:
     the Levenberg-Marquardt damping and the L-BFGS Jacobi scaling both divide by them, and a
