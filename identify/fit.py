@@ -87,7 +87,7 @@ class FitResult:
     sigma: dict  # noise level used per channel
     noise_known: bool
     converged: bool
-    iterations: int
+    iterations: int  # Levenberg-Marquardt (or L-BFGS) iterations on parameters and states
     seconds: float
     history: list
     problem: Problem
@@ -98,6 +98,7 @@ class FitResult:
     # (segment, data RMS before, after) [noise std] of every segment restarted from its guess
     restarted: list = dataclasses.field(default_factory=list)
     verdict: Verdict | None = None
+    state_evaluations: int = 0  # Jacobian evaluations of the states-only solves
     sample_noise: dict = dataclasses.field(default_factory=dict)  # noise read off the samples
     tau: dict = dataclasses.field(default_factory=dict)  # residual autocorrelation time [samples]
 
@@ -113,7 +114,8 @@ class FitResult:
         u = self.uncertainty
         out = {"parameters": {}, "rms": {k: float(v) for k, v in self.rms.items()},
                "converged": bool(self.converged), "iterations": int(self.iterations),
-               "adequate": self.adequate, "warnings": self.warnings}
+               "adequate": self.adequate, "warnings": self.warnings,
+               "state_evaluations": int(self.state_evaluations)}
         for i, n in enumerate(self.names):
             finite = bool(np.isfinite(u.std[i]))
             out["parameters"][n] = {
@@ -280,7 +282,7 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     # and which candidate is right is better told once the parameters have moved (step 3).
     first = initial_states(problem, theta0, seg.state_candidates, max_iter=_STATE_ITERATIONS,
                            huber_k=_HUBER_K, restart_rms=np.inf)
-    iterations = first.iterations
+    iterations, state_evaluations = 0, first.iterations
     x0 = np.concatenate([theta0, first.states.ravel()])
 
     def rj(x):
@@ -345,7 +347,7 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
         say(f"restarting {bad.size} segment(s) from their guesses")
         out = initial_states(problem, theta, seg.state_candidates, bad, _RESTART_ITERATIONS,
                              huber_k=_HUBER_K, restart_rms=_RESTART_RMS, states=states)
-        iterations += out.iterations
+        state_evaluations += out.iterations
         for s_ in bad[out.rms[bad] < rms_seg[bad]]:
             states[s_] = out.states[s_]
             restarted.append((int(s_), float(rms_seg[s_]), float(out.rms[s_])))
@@ -400,6 +402,7 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
         out = initial_states(problem, theta, seg.state_candidates, val,
                              _VALIDATION_ITERATIONS, huber_k=None, restart_rms=_RESTART_RMS,
                              states=states)
+        state_evaluations += out.iterations
         x = np.concatenate([theta, out.states.ravel()])
         pred, _ = problem.predictions(x[:P], x[P:].reshape(S, N))
         m = seg.mask & validation[:, None, None]
@@ -419,6 +422,7 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
                      start=problem.ref_values, uncertainty=unc, rms=rms,
                      validation_rms=validation_rms, sigma=dict(zip(channels, map(float, sigma))),
                      noise_known=noise_known, converged=verdict.converged, iterations=iterations,
+                     state_evaluations=state_evaluations,
                      seconds=time.perf_counter() - t_start, history=history, problem=problem,
                      x=x, train_rows=train_rows, validation_segments=np.nonzero(validation)[0],
                      method=method, restarted=restarted, verdict=verdict,

@@ -49,6 +49,7 @@ def table(result: FitResult, truth: dict | None = None) -> str:
         lines.append("noise levels estimated from the residuals; read off the samples: " + ", ".join(
             f"{c}={v:.3g}" for c, v in result.sample_noise.items()))
     lines.append(f"converged: {result.converged} after {result.iterations} iterations "
+                 f"and {result.state_evaluations} states-only Jacobian evaluations "
                  f"({result.method}, {result.seconds:.1f} s)")
     lines.append(f"adequate: {result.adequate} (does the model explain the data?)")
     lines += [f"  - {w}" for w in result.warnings]
