@@ -17,11 +17,10 @@ FORBIDDEN = ("../" + "shared", "shared" + "/spec", "MODEL" + ".md", "INTERFACES"
 
 
 def _tracked_files() -> list[str]:
-    try:
-        out = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True,
-                             check=True).stdout
-    except (OSError, subprocess.CalledProcessError):
-        pytest.skip("not a git checkout (git ls-files failed)")
+    # The tests run from a checkout (CI clones the repository); without git there is
+    # nothing to check, which is a failure, not a pass.
+    out = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True,
+                         check=True).stdout
     return [p for p in out.decode("utf-8").split("\0") if p]
 
 
