@@ -78,7 +78,7 @@ def build_segments(logs: list[Log], terrains: list, segment_seconds: float, para
         K = n - 1
         n_seg = max(1, math.ceil(K / L))
         starts = np.arange(n_seg) * L
-        guess = np.asarray(rover.guess_states(lg, starts, params))
+        guess = np.asarray(rover.guess_states(lg, starts, params, terrains[li]))
         u_all = np.stack([lg.columns[c] if c in lg.columns else np.full(n, np.nan)
                           for c in rover.inputs], axis=1)
         y_all = np.stack([lg.columns[c] if c in lg.columns else np.zeros(n) for c in channels], 1)

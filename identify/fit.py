@@ -38,7 +38,7 @@ from .data import build_segments, check_logs, terrain_for_log
 from .jacobian import gram, restrict, rmatvec, scale_rows
 from .problem import Problem
 from .rovers import RoverID
-from .segment_states import initial_states, segment_rms
+from .segment_states import fit_segment_states, initial_states, segment_rms
 from .signals import autocorrelation, difference_noise, integrated_autocorrelation_time
 from .solvers import column_floor, huber_residuals, levenberg_marquardt, optax_then_lbfgs
 from .uncertainty import Uncertainty, gauss_newton_uncertainty
@@ -403,7 +403,22 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
                              _VALIDATION_ITERATIONS, huber_k=None, restart_rms=_RESTART_RMS,
                              states=states)
         state_evaluations += out.iterations
-        x = np.concatenate([theta, out.states.ravel()])
+        held, held_rms = out.states, out.rms
+        # A held-out segment still far from its samples starts again where the fitted model
+        # carries the segment before it: its place on the terrain and its wheels' spin then
+        # come from the fit, not from the measurements alone (a log without a position).
+        for v in val:
+            prev = v - 1
+            if (prev < 0 or seg.log_index[prev] != seg.log_index[v]
+                    or not held_rms[v] > _RESTART_RMS):
+                continue
+            trial = held.copy()
+            trial[v] = problem.predictions(theta, held)[1][prev]
+            chained = fit_segment_states(problem, theta, trial, [v], _VALIDATION_ITERATIONS)
+            state_evaluations += chained.iterations
+            if chained.rms[v] < held_rms[v]:
+                held[v], held_rms[v] = chained.states[v], chained.rms[v]
+        x = np.concatenate([theta, held.ravel()])
         pred, _ = problem.predictions(x[:P], x[P:].reshape(S, N))
         m = seg.mask & validation[:, None, None]
         validation_rms = _rms(pred, seg.y, m, channels)

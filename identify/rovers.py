@@ -9,8 +9,8 @@ The fit (data.py, problem.py, fit.py, cli.py, report.py) is written once against
 - the segment state vector: `state_size` numbers a multiple-shooting segment starts from (the
   states that enter the dynamics), `state_from_vector` / `vector_from_state` to and from the
   model's state, and `continuity_scale` per component;
-- `guess_states(log, starts, params)`: candidate first guesses (K, S, N) of segment start
-  states from the measured columns (the fit keeps per segment the candidate that explains
+- `guess_states(log, starts, params, terrain)`: candidate first guesses (K, S, N) of segment
+  start states from the measured columns and the terrain they were recorded on (the fit keeps per segment the candidate that explains
   it best);
 - `inputs` (the log columns replayed as the held command, in command order), `outputs` (the
   log columns the model predicts; a fit compares those a log has), `default_fit`, and `log_kind`
@@ -39,6 +39,7 @@ from rover_jax.params import ParameterError
 from rover_jax.rollout import PLANAR_ROLLED as PLANAR_ROVER
 from rover_jax.rollout import Rover
 
+from .registration import register
 from .signals import local_quadratic
 
 
@@ -57,7 +58,7 @@ class RoverID:
     vector_from_state: Callable  # the model's state -> (state_size,)
     state_names: tuple[str, ...]  # one per vector component (for messages and reports)
     continuity_scale: np.ndarray  # (state_size,) [SI]
-    guess_states: Callable  # (log, starts, params) -> (K, len(starts), state_size)
+    guess_states: Callable  # (log, starts, params, terrain) -> (K, len(starts), state_size)
     inputs: tuple[str, ...]
     outputs: tuple[str, ...]
     default_fit: tuple[str, ...]
@@ -113,7 +114,7 @@ def _smoothed(log, name, at, half_width):
     return local_quadratic(log.t, log.columns[name], at, half_width)
 
 
-def _planar_guess(log, starts: np.ndarray, params) -> np.ndarray:
+def _planar_guess(log, starts: np.ndarray, params, terrain) -> np.ndarray:
     """Candidate start states (K, len(starts), 10) read off the measurements.
 
     Values and rates are local quadratic fits (identify/signals.py), never differences of
@@ -160,14 +161,22 @@ def _planar_guess(log, starts: np.ndarray, params) -> np.ndarray:
         base[:, 0] = x_run[starts]
         speeds = [r[starts] for r in rolling]
     positions = [base[:, 0]]
+    matched = None
     if "x" not in cols:
         # Without a position the integrated speed drifts (a few percent of slip), and a
         # segment placed a bump away fits its struts in a wrong minimum: X candidates spread
         # over the drift the integration may have gathered since the log's start.
         span = _X_DRIFT_FLOOR + _X_DRIFT_RATE * np.abs(base[:, 0])
         positions = [base[:, 0] + f * span for f in np.linspace(-1.0, 1.0, _X_OFFSETS)]
+        # Once the wheels spin out the integrated speed runs metres ahead: X matched to the
+        # terrain under the struts (identify/registration.py) is one more candidate, with
+        # its own speed.
+        matched = register(log, params, terrain)
+    pairs = [(x0, sp) for x0 in positions for sp in speeds]
+    if "x" not in cols and matched is not None:
+        pairs.append((matched[starts], local_quadratic(t, matched, starts, _SLOPE_WINDOW)[1]))
     out = []
-    for x0, speed in ((x0, sp) for x0 in positions for sp in speeds):
+    for x0, speed in pairs:
         # Below the slip regularisation speed even a small speed error is a large slip (at
         # 1 cm/s, 20% with v_eps = 5 cm/s); a start that slow is taken as rolling from rest.
         speed = np.where(np.abs(speed) < _REST_SPEED, 0.0, speed)
@@ -221,7 +230,7 @@ def _fw_to_vector(s: FourWheelState):
     return jnp.concatenate([s.q[:3], s.qd])
 
 
-def _fw_guess(log, starts: np.ndarray, params) -> np.ndarray:
+def _fw_guess(log, starts: np.ndarray, params, terrain) -> np.ndarray:
     """Pose from the rates integrated (as the planar X), rates as measured (else the
     derivative of the pose), spins rolling without slip at each wheel's own forward speed
     over ground (body twist and steering angle at the start, eq 38), for the reason the

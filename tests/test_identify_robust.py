@@ -110,3 +110,31 @@ def test_a_wrong_model_is_called_inadequate(clean):
     print("\n", res.warnings)
     assert not res.adequate
     assert any("omega_f" in w for w in res.warnings)
+
+
+def test_without_a_position_the_struts_place_the_rover_on_the_terrain(clean):
+    """Without x the integrated wheel speed runs ahead of a spinning rover; the struts matched
+    to the terrain (identify/registration.py) place it to a few centimetres once the wheels
+    have spun out (before that, on little relief, the wheel speeds are the better guess and
+    the fit keeps that candidate)."""
+    from rover_jax import params as planar_params
+    from rover_jax.terrain import parse_terrain_spec
+
+    from identify.registration import register
+
+    noisy = _log(clean, 0.01, 6, False)
+    noisy.columns.pop("x")
+    truth = clean.columns["x"]
+    matched = register(noisy, planar_params.preset("paper"), parse_terrain_spec(TERRAIN))
+    R = float(planar_params.preset("paper").R_F)
+    slower = np.minimum(np.abs(clean.columns["omega_f"]), np.abs(clean.columns["omega_r"])) * R
+    rolled = np.concatenate([[0.0], np.cumsum(0.5 * (slower[1:] + slower[:-1])
+                                              * np.diff(clean.t))])
+    late = clean.t > 0.75 * clean.t[-1]
+    print("\nregistered X error, last quarter: max", np.max(np.abs(matched - truth)[late]),
+          "; rolled:", np.max(np.abs(rolled - truth)[late]))
+    assert np.max(np.abs(rolled - truth)[late]) > 0.5  # the wheel speeds mislead here
+    assert np.max(np.abs(matched - truth)[late]) < 0.08
+    # A log with a position needs none.
+    assert register(_log(clean, 0.01, 6, False), planar_params.preset("paper"),
+                    parse_terrain_spec(TERRAIN)) is None
