@@ -90,7 +90,7 @@ def _rover_in_metadata(path: str) -> str | None:
 
 
 def _choose_rover(args, paths) -> rovers_mod.RoverID:
-    from rover_jax.cli import UsageError
+    from rover_jax.errors import UsageError
 
     if args.rover is not None:
         return rovers_mod.get(args.rover)
@@ -104,7 +104,7 @@ def _choose_rover(args, paths) -> rovers_mod.RoverID:
 def run(args) -> int:
     import jax
 
-    from rover_jax.cli import UsageError
+    from rover_jax.errors import UsageError
 
     # Identification runs in float64: the multiple-shooting normal equations (stiff
     # continuity rows beside noise-weighted data rows) are far too ill-conditioned for

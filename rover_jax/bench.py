@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .cli import UsageError
+from .errors import UsageError
 from .devices import per_device, shard_if_divisible
 
 DTYPES = ("float32", "float64")

@@ -1,16 +1,15 @@
 """The `rover-jax` command line: one entry point, one subcommand per module.
 
 Each subcommand lives in a module exposing `add_parser(subparsers)` and `run(args) -> int`.
-Modules are imported lazily and skipped when they do not exist yet, so the command line
-works while identify / tune / reproduce are still being written. Exit status (docs/interfaces.md):
-0 success, 2 bad input (one line on stderr, no traceback), 1 anything else.
+Modules are imported lazily: a command pays only for its own imports. Exit status
+(docs/interfaces.md): 0 success, 2 bad input (an `InputError`, one line on stderr, no
+traceback), 1 anything else.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
-import os
 import sys
 import traceback
 
@@ -32,19 +31,9 @@ SUBCOMMAND_MODULES = (
 )
 
 
-class UsageError(ValueError):
-    """Bad command-line input that argparse cannot see (inconsistent options, a rate that
-    does not divide the step...). The message is one line; main() exits with status 2.
-    Other modules may subclass it for their own bad-input errors."""
-
-
-def _bad_input_errors() -> tuple[type[BaseException], ...]:
-    from .extras import MissingExtra
-    from .logs import LogError
-    from .params import ParameterError
-    from .terrain import TerrainSpecError
-
-    return (UsageError, ParameterError, LogError, TerrainSpecError, MissingExtra)
+# Every bad-input error of the library derives from InputError (rover_jax/errors.py); main()
+# prints it as one line and exits with status 2.
+from .errors import InputError, UsageError  # noqa: F401  (UsageError: the public name here too)
 
 
 def _missing(err: ModuleNotFoundError, name: str) -> bool:
@@ -127,23 +116,6 @@ def _one_line(message: str) -> str:
     return " ".join(str(message).split()) or "bad input"
 
 
-def enable_compilation_cache() -> None:
-    """Keep compiled XLA programs on disk (ROVER_JAX_CACHE, default ~/.cache/rover-jax/xla;
-    ROVER_JAX_CACHE=0 turns it off): the rollouts and their Jacobians take tens of seconds
-    to compile on a small machine, and a second run with the same shapes then skips that."""
-    import jax
-
-    where = os.environ.get("ROVER_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache",
-                                                            "rover-jax", "xla"))
-    if where in ("0", ""):
-        return
-    try:
-        jax.config.update("jax_compilation_cache_dir", where)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
-    except Exception:  # noqa: BLE001 - a cache is an optimisation, never a failure
-        pass
-
-
 def main(argv=None) -> int:
     """Run the command line; returns the exit status (the console script exits with it)."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -156,7 +128,8 @@ def main(argv=None) -> int:
     if run is None:
         parser.print_help(sys.stderr)
         return 2
-    from .devices import chunk_size, expose_cpu_cores, prefer_fast_compile
+    from .devices import (chunk_size, enable_compilation_cache, expose_cpu_cores,
+                          prefer_fast_compile)
 
     prefer_fast_compile(compile_bound=args.command in COMPILE_BOUND_COMMANDS)
     if args.command in BATCH_COMMANDS:
@@ -166,11 +139,10 @@ def main(argv=None) -> int:
     except ValueError as err:
         print(f"rover-jax: error: {err}", file=sys.stderr)
         return 2
-    bad_input = _bad_input_errors()
     enable_compilation_cache()
     try:
         status = run(args)
-    except bad_input as err:
+    except InputError as err:
         print(f"rover-jax: error: {_one_line(err)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -25,6 +25,9 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+# Programs that took at least this long to compile are kept on disk.
+_CACHE_MIN_COMPILE_S = 1.0
+
 _FLAG = "--xla_force_host_platform_device_count"
 _PRESET_FLAG = "--xla_cpu_opt_preset"
 _EMITTER_FLAG = "--xla_cpu_use_fusion_emitters"
@@ -201,3 +204,23 @@ def in_chunks(fn, batched: tuple[bool, ...], chunk: int | None = None):
         return jax.tree_util.tree_map(lambda a: a.reshape((batch,) + a.shape[2:]), out)
 
     return call
+
+
+def enable_compilation_cache(path: str | None = None) -> str | None:
+    """Keep compiled XLA programs on disk: in `path`, else ROVER_JAX_CACHE, else
+    ~/.cache/rover-jax/xla; ROVER_JAX_CACHE=0 (or empty) leaves the cache off. The rollouts
+    and their Jacobians take tens of seconds to compile on a small machine, and a second run
+    with the same shapes then skips that. Returns the folder, or None where the cache is off
+    or its folder cannot be made (a cache is an optimisation, never a failure)."""
+    where = path or os.environ.get("ROVER_JAX_CACHE",
+                                   os.path.join(os.path.expanduser("~"), ".cache", "rover-jax",
+                                                "xla"))
+    if where in ("0", ""):
+        return None
+    try:
+        os.makedirs(where, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", where)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", _CACHE_MIN_COMPILE_S)
+    except Exception:  # noqa: BLE001 - see the docstring
+        return None
+    return where

@@ -12,13 +12,15 @@ from __future__ import annotations
 import importlib
 import sys
 
+from .errors import InputError
+
 __all__ = ["EXTRAS", "MissingExtra", "available", "require", "skipped_note", "figures_wanted"]
 
 # extra -> the module it installs.
 EXTRAS = {"plot": "matplotlib", "parquet": "pyarrow"}
 
 
-class MissingExtra(Exception):
+class MissingExtra(InputError):
     """An optional dependency is not installed. str() is one line naming the pip command."""
 
     def __init__(self, extra: str, needed_for: str):

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from .errors import InputError
 from .extras import MissingExtra
 from .files import make_ordinary
 
@@ -108,7 +109,7 @@ def _normalise_unit(unit: str) -> str:
     return _ALIASES.get(u.lower(), u)
 
 
-class LogError(ValueError):
+class LogError(InputError):
     """Bad log input. str() is one line: `FILE: column 'C' row R: problem`."""
 
     def __init__(self, path, problem: str, column: str | None = None, row: int | None = None):

@@ -13,8 +13,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .errors import InputError
 
-class ParameterError(ValueError):
+
+class ParameterError(InputError):
     """A bad parameter value or name; the message is one line."""
 
 

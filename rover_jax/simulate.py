@@ -15,8 +15,6 @@ report progress.
 from __future__ import annotations
 
 import argparse
-import functools
-import json
 import math
 import os
 import sys
@@ -26,12 +24,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .cli import UsageError
+from .errors import UsageError
 from .extras import require
-from .logs import LOG_FORMATS, PLANAR_INPUTS, PLANAR_OUTPUTS, LogError, read_log, si_unit, write_log
+from .logs import LOG_FORMATS, PLANAR_INPUTS, PLANAR_OUTPUTS, read_log, write_log
 from .params import PARAM_NAMES, PRESETS, parse_assignments, preset, to_dict
-from .rollout import PLANAR, Inputs, initial_state, rollout
-from .statics import static_equilibrium
+from .rollout import initial_state
+from .recording import (CHUNK_SECONDS, log_columns, log_metadata, plot_run, replay_schedule,
+                        run_intervals, uniform_schedule, write_json)
 from .terrain import TERRAIN_KINDS, parse_terrain_spec
 
 # Arm PD servo about the reference angle (docs/model.md has no arm controller for open-loop runs):
@@ -42,8 +41,6 @@ SERVO_D = 300.0  # [N m s / rad]
 # The servo is sampled once per log interval; its damping term D h / J must stay well below
 # 2 for the sampled loop to be stable, which bounds the log interval when it is used.
 SERVO_MAX_INTERVAL = 0.02  # [s]
-# Simulated time per jitted chunk (progress granularity).
-CHUNK_SECONDS = 2.0
 
 EXCITE_HELP = """\
 --excite program (wheel torques in N m, arm in rad, t in s, D = duration):
@@ -136,56 +133,6 @@ def _arm_servo(params, ref, terrain, state, t, u, pstate):
     return jnp.stack([u[0], u[1], tau]), pstate
 
 
-def _record_raw(params, ref, terrain, law, command, state):
-    return state, command
-
-
-@functools.partial(jax.jit, static_argnames=("substeps", "scheme", "servo", "rover"))
-def _chunk(params, ref, terrain, state, t, dt, u, *, substeps, scheme, servo, rover=PLANAR):
-    """Integrate len(t) log intervals from `state`. Returns (state at the end, the measured
-    channels of each interval's start state under its command)."""
-    law = rover.default_law()
-    final, _, (ends, commands) = rollout(
-        params, terrain, state, Inputs(t=t, dt=dt, u=u), law=law,
-        policy=_arm_servo if servo else None, substeps=substeps, scheme=scheme,
-        record=_record_raw, checkpoint=False, ref=ref, rover=rover)
-    starts = jax.tree_util.tree_map(lambda s, e: jnp.concatenate([s[None], e[:-1]]), state, ends)
-    rows = jax.vmap(lambda s, c: rover.measurements(params, ref, terrain, law, c, s))(starts,
-                                                                                     commands)
-    return final, rows
-
-
-_static_equilibrium = jax.jit(static_equilibrium)
-
-
-def run_intervals(params, terrain, state0, t, dt, u, *, substeps: int, scheme: str = "imex",
-                  servo: bool, chunk: int, progress=None, rover=PLANAR) -> dict[str, np.ndarray]:
-    """Simulate len(t) log intervals (numpy arrays t, dt (K,), u (K, n_inputs)) in chunks of
-    `chunk` intervals; returns the measured channels per interval start, (K,) numpy arrays
-    each. rover: the model (rollout.Rover); the arm servo is planar only."""
-    K = t.shape[0]
-    n_chunks = -(-K // chunk)
-    pad = n_chunks * chunk - K
-    if pad:  # the padding repeats the last interval; its rows are dropped
-        t = np.concatenate([t, t[-1] + dt[-1] * np.arange(1, pad + 1)])
-        dt = np.concatenate([dt, np.full(pad, dt[-1])])
-        u = np.concatenate([u, np.repeat(u[-1:], pad, axis=0)])
-    ref = _static_equilibrium(params) if rover is PLANAR else jax.jit(rover.reference)(params)
-    state = state0
-    pieces = []
-    start = time.perf_counter()
-    for c in range(n_chunks):
-        sl = slice(c * chunk, (c + 1) * chunk)
-        state, rows = _chunk(params, ref, terrain, state, jnp.asarray(t[sl]), jnp.asarray(dt[sl]),
-                             jnp.asarray(u[sl]), substeps=substeps, scheme=scheme, servo=servo,
-                             rover=rover)
-        pieces.append(jax.device_get(rows))
-        if progress is not None:
-            done = min((c + 1) * chunk, K)
-            progress(done, K, time.perf_counter() - start)
-    return {k: np.concatenate([p[k] for p in pieces])[:K].astype(np.float64) for k in pieces[0]}
-
-
 # ---------------------------------------------------------------------------------------------
 # Input programs (numpy, sampled at the log times: one row per log interval)
 
@@ -259,91 +206,6 @@ def _check_output_paths(args) -> None:
 # Scenario set-up
 
 
-def _uniform_schedule(duration: float, rate: float, dt: float):
-    record_every = int(round(1.0 / (rate * dt)))
-    if record_every < 1 or abs(record_every * rate * dt - 1.0) > 1e-9:
-        raise UsageError(f"--rate {rate:g} Hz does not divide the step: 1/(rate*dt) = "
-                         f"{1.0 / (rate * dt):.6g} must be an integer (dt = {dt:g} s)")
-    n = duration * rate
-    K = int(round(n))
-    if K < 1 or abs(n - K) > 1e-6 * max(1.0, n):
-        raise UsageError(f"--duration {duration:g} s is not a whole number of log intervals at "
-                         f"--rate {rate:g} Hz")
-    # K intervals end at t = duration; one more row holds the state (and command) there.
-    t = np.arange(K + 1, dtype=np.float64) / rate
-    return t, np.full(K + 1, 1.0 / rate), record_every
-
-
-def _replay_schedule(log, duration: float | None, dt: float):
-    t_all = log.t
-    if t_all.size < 2:
-        raise UsageError(f"--inputs {log.path}: needs at least 2 rows to replay, has {t_all.size}")
-    span = float(t_all[-1] - t_all[0])
-    if duration is None:
-        n = t_all.size
-    else:
-        if duration > span * (1 + 1e-12) + 1e-12:
-            raise UsageError(f"--duration {duration:g} s exceeds the span of --inputs "
-                             f"{log.path} ({span:g} s)")
-        n = int(np.searchsorted(t_all - t_all[0], duration * (1 + 1e-12) + 1e-12, side="right"))
-        if n < 2:
-            raise UsageError(f"--duration {duration:g} s covers fewer than 2 rows of {log.path}")
-    t = t_all[:n].astype(np.float64)
-    gaps = np.diff(t)
-    dts = np.append(gaps, gaps[-1])
-    substeps = int(math.ceil(float(gaps.max()) / dt - 1e-6))
-    return t, dts, max(substeps, 1), n
-
-
-def log_metadata(args, truth, overrides, terrain_spec, dt, substeps, rate, duration, noise_std,
-                 program, columns, **extra) -> dict:
-    """The sidecar of a simulated log: what made it (preset, overrides, the full truth, terrain,
-    steps, noise, seed, inputs) and each column's unit; `extra` adds rover-specific keys."""
-    return {
-        "generator": "rover-jax simulate",
-        **{k: v for k, v in extra.items() if k == "rover"},
-        "preset": args.preset,
-        "overrides": overrides,
-        "parameters": truth,
-        "truth": truth,
-        "terrain": terrain_spec,
-        "dt": dt,
-        "substeps": substeps,
-        "rate": rate,
-        "duration": duration,
-        "v0": float(args.v0),
-        "seed": int(args.seed),
-        "noise": float(args.noise),
-        "noise_std": noise_std,
-        "scheme": args.scheme,
-        "inputs": program,
-        **{k: v for k, v in extra.items() if k != "rover"},
-        "units": {c: si_unit(c) for c in columns},
-    }
-
-
-def log_columns(t, rows, inputs, outputs, noise: float, seed: int):
-    """The log's columns from a run's records, with Gaussian sensor noise of `noise` times
-    each measured column's spread (its std goes to the metadata). A run that diverged is
-    bad input (exit 2), not a log with NaN in it."""
-    bad = [c for c in outputs if not np.all(np.isfinite(rows[c]))]
-    if bad:
-        k = int(np.flatnonzero(~np.isfinite(rows[bad[0]]))[0])
-        raise UsageError(f"the simulation diverged at t = {t[k]:g} s (column {bad[0]}); try a "
-                         f"smaller --dt or --scheme imex")
-    columns = {"t": t}
-    columns.update({c: rows[c] for c in inputs})
-    columns.update({c: rows[c] for c in outputs})
-    rng = np.random.default_rng([int(seed), 2])
-    noise_std = {}
-    for c in outputs:
-        std = float(noise * np.std(columns[c]))
-        noise_std[c] = std
-        if std > 0:
-            columns[c] = columns[c] + rng.normal(0.0, std, size=columns[c].shape)
-    return columns, noise_std
-
-
 def run(args) -> int:
     jax.config.update("jax_enable_x64", True)
     for name in ("--dt", "--rate", "--duration"):
@@ -377,7 +239,7 @@ def run(args) -> int:
     terrain = parse_terrain_spec(terrain_spec)
 
     if log is not None:
-        t, dts, substeps, n = _replay_schedule(log, args.duration, dt)
+        t, dts, substeps, n = replay_schedule(log, args.duration, dt)
         duration = float(t[-1] - t[0])
         rate = None
         servo = "torque_arm" not in log.columns
@@ -387,7 +249,7 @@ def run(args) -> int:
     else:
         duration = 10.0 if args.duration is None else float(args.duration)
         rate = 100.0 if args.rate is None else float(args.rate)
-        t, dts, substeps = _uniform_schedule(duration, rate, dt)
+        t, dts, substeps = uniform_schedule(duration, rate, dt)
         servo = True
         if args.excite:
             u = excitation(t, duration, args.seed)
@@ -417,7 +279,8 @@ def run(args) -> int:
             print(f"{line} ({elapsed:.1f} s)", file=sys.stderr, flush=True)
 
     wall = time.perf_counter()
-    rows = run_intervals(params, terrain, state0, t, dts, u, substeps=substeps, scheme=args.scheme, servo=servo, chunk=chunk,
+    rows = run_intervals(params, terrain, state0, t, dts, u, substeps=substeps, scheme=args.scheme, chunk=chunk,
+                         policy=_arm_servo if servo else None,
                          progress=progress)
     wall = time.perf_counter() - wall
 
@@ -432,9 +295,9 @@ def run(args) -> int:
     if args.out is not None:
         write_log(args.out, columns, meta)
     if args.json is not None:
-        _write_json(args.json, summary)
+        write_json(args.json, summary)
     if args.plot is not None:
-        _plot(args.plot, columns, program)
+        plot_run(args.plot, columns, program, _PLANAR_PANELS)
     if not args.quiet:
         print(f"simulate: {len(t)} rows, {duration:g} s, x {summary['distance_m']:+.3f} m, "
               f"final speed {summary['final_vx']:.3f} m/s, wall {wall:.1f} s"
@@ -463,41 +326,9 @@ def _summary(columns, truth, duration, wall, out) -> dict:
     }
 
 
-def _write_json(path: str, data: dict) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w", encoding="utf-8") as fh:
-        json.dump(data, fh, indent=2, sort_keys=True)
-        fh.write("\n")
-    os.replace(tmp, path)
-
-
 _PLANAR_PANELS = (
     (("x",), "x [m]"), (("vx",), "vx [m/s]"),
     (("pitch", "arm"), "angle [rad]"), (("susp_f", "susp_r"), "compression [m]"),
     (("torque_f", "torque_r", "torque_arm"), "torque [N m]"),
     (("fx_f", "fx_r", "fz_f", "fz_r"), "tyre force [N]"),
 )
-
-
-def _plot(path: str, columns: dict, title: str, panels=_PLANAR_PANELS) -> None:
-    """Six panels (3 x 2) of (column names, axis label)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    t = columns["t"]
-    fig, axes = plt.subplots(3, 2, figsize=(11, 8), sharex=True)
-    for ax, (names, label) in zip(axes.ravel(), panels):
-        for c in names:
-            ax.plot(t, columns[c], label=c, lw=1)
-        ax.set_ylabel(label)
-        ax.grid(alpha=0.3)
-        if len(names) > 1:
-            ax.legend(fontsize=8)
-    for ax in axes[-1]:
-        ax.set_xlabel("t [s]")
-    fig.suptitle(f"rover-jax simulate: {title}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)

@@ -19,6 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .errors import InputError
+
 __all__ = [
     "Terrain",
     "TerrainTable",
@@ -86,7 +88,7 @@ jax.tree_util.register_dataclass(
 )
 
 
-class TerrainSpecError(ValueError):
+class TerrainSpecError(InputError):
     """A terrain spec string (or the profile file it names) is malformed; message is one line."""
 
 

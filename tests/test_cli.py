@@ -225,3 +225,38 @@ def test_progress_lines_are_not_repeated(capsys):
     progress = [ln.split(" (")[0] for ln in lines if "simulated" in ln]
     assert progress == ["simulate: 2.0/4.0 s simulated", "simulate: 4.0/4.0 s simulated"], lines
     assert lines[-1].startswith("simulate: 201 rows, 4 s")
+
+
+def test_every_bad_input_error_is_an_input_error():
+    """One base class: the command line maps it to exit 2 in one place, a caller of the
+    library catches every kind of bad input with it."""
+    from rover_jax.errors import InputError, UsageError
+    from rover_jax.extras import MissingExtra
+    from rover_jax.logs import LogError
+    from rover_jax.params import ParameterError
+    from rover_jax.terrain import TerrainSpecError, parse_terrain_spec
+
+    for kind in (UsageError, ParameterError, LogError, TerrainSpecError, MissingExtra):
+        assert issubclass(kind, InputError), kind
+    with pytest.raises(InputError):
+        parse_terrain_spec("no-such-terrain:1")
+
+
+def test_the_compilation_cache_turned_off_makes_no_folder(tmp_path, monkeypatch):
+    from rover_jax.devices import enable_compilation_cache
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("ROVER_JAX_CACHE", "0")
+    assert enable_compilation_cache() is None
+    assert os.listdir(tmp_path) == []
+    import jax
+
+    before = (jax.config.jax_compilation_cache_dir,
+              jax.config.jax_persistent_cache_min_compile_time_secs)
+    where = str(tmp_path / "cache")
+    monkeypatch.setenv("ROVER_JAX_CACHE", where)
+    try:
+        assert enable_compilation_cache() == where and os.path.isdir(where)
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before[0])
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", before[1])

@@ -8,13 +8,12 @@ from the preset, which is where every fit starts.
 from __future__ import annotations
 
 import json
-import os
 
 import numpy as np
 import pytest
 
 from rover_jax.cli import main
-from rover_jax.logs import PLANAR_OUTPUTS, Log, read_log, write_log
+from rover_jax.logs import PLANAR_OUTPUTS, Log, read_log
 
 from identify.fit import fit_logs
 

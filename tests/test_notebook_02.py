@@ -5,7 +5,6 @@ import json
 import os
 
 import nbformat
-import numpy as np
 import pytest
 
 nbclient = pytest.importorskip("nbclient")

@@ -7,8 +7,6 @@ import os
 import re
 import subprocess
 
-import pytest
-
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 THIS = os.path.relpath(os.path.abspath(__file__), ROOT).replace(os.sep, "/")
 # Pointers to working material that users never see. Written in pieces so that this file

@@ -14,7 +14,6 @@ the device count (padding repeats the first sample and is cut off).
 from __future__ import annotations
 
 import functools
-import os
 
 import jax
 import jax.numpy as jnp
@@ -22,22 +21,14 @@ import numpy as np
 
 from rover_jax import controller as C
 from rover_jax.devices import batch_mesh, per_device, shard_batch
+# The one compilation cache, under the name the notebooks and tests call it by here.
+from rover_jax.devices import enable_compilation_cache  # noqa: F401
 
 from . import rovers
 from .objective import ObjectiveConfig, rollout_metrics
 from .scenarios import Scenario
 
 DTYPE = jnp.float32
-
-
-def enable_compilation_cache(path: str | None = None) -> str:
-    """Persistent XLA cache (a closed-loop gradient compiles in about a minute on 2 cores);
-    ROVER_JAX_CACHE or ~/.cache/rover-jax/xla by default (as the CLI)."""
-    path = path or os.environ.get("ROVER_JAX_CACHE") or os.path.expanduser("~/.cache/rover-jax/xla")
-    os.makedirs(path, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    return path
 
 
 def cast(tree, dtype=None):

@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from rover_jax.cli import UsageError
+from rover_jax.errors import UsageError
 from rover_jax.extras import figures_wanted, require
 
 

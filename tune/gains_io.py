@@ -18,7 +18,7 @@ import os
 import jax.numpy as jnp
 import numpy as np
 
-from rover_jax.cli import UsageError
+from rover_jax.errors import UsageError
 from rover_jax.controller import Gains
 
 FORMAT = "rover_jax.gains/1"

@@ -28,7 +28,7 @@ from typing import Callable
 import jax.numpy as jnp
 import numpy as np
 
-from rover_jax.cli import UsageError
+from rover_jax.errors import UsageError
 
 from . import rovers
 from .batch import DTYPE, evaluate

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 from rover_jax import controller as C
 from rover_jax import four_wheel_control as FC
 from rover_jax import params as planar_params
-from rover_jax.cli import UsageError
+from rover_jax.errors import UsageError
 from rover_jax.four_wheel import params as fw_params
 
 from .objective import ObjectiveConfig

@@ -15,11 +15,11 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from rover_jax.cli import UsageError
+from rover_jax.errors import UsageError
 from rover_jax.controller import Gains
 
 from . import rovers
-from .batch import DTYPE, broadcast, cast, evaluate
+from .batch import broadcast, cast, evaluate
 from .objective import ObjectiveConfig
 
 GAINS = ("M_des", "K_d", "K_p", "K_F")

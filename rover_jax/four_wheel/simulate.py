@@ -18,10 +18,10 @@ import time
 import jax.numpy as jnp
 import numpy as np
 
-from ..cli import UsageError
+from ..errors import UsageError
 from ..logs import read_log, write_log
-from ..simulate import (CHUNK_SECONDS, _plot, _replay_schedule, _uniform_schedule, _write_json,
-                        log_columns, log_metadata, run_intervals)
+from ..recording import (CHUNK_SECONDS, log_columns, log_metadata, plot_run, replay_schedule,
+                         run_intervals, uniform_schedule, write_json)
 from ..terrain import parse_terrain_spec
 from .model import WHEELS
 from .params import parse_assignments, preset, to_dict
@@ -100,7 +100,7 @@ def run_four_wheel(args) -> int:
                          "horizontal plane; use a flat terrain")
 
     if log is not None:
-        t, dts, substeps, n = _replay_schedule(log, args.duration, dt)
+        t, dts, substeps, n = replay_schedule(log, args.duration, dt)
         duration = float(t[-1] - t[0])
         rate = None
         # A schedule without steering columns drives straight ahead (logs.read_log).
@@ -110,7 +110,7 @@ def run_four_wheel(args) -> int:
     else:
         duration = 10.0 if args.duration is None else float(args.duration)
         rate = 100.0 if args.rate is None else float(args.rate)
-        t, dts, substeps = _uniform_schedule(duration, rate, dt)
+        t, dts, substeps = uniform_schedule(duration, rate, dt)
         if args.excite:
             u = excitation(t, duration, args.seed)
             program = "excite"
@@ -140,7 +140,7 @@ def run_four_wheel(args) -> int:
 
     wall = time.perf_counter()
     rows = run_intervals(params, terrain, state0, t, dts, u, substeps=substeps,
-                         scheme=args.scheme, servo=False, chunk=chunk, progress=progress,
+                         scheme=args.scheme, chunk=chunk, progress=progress,
                          rover=FOUR_WHEEL)
     wall = time.perf_counter() - wall
     columns, noise_std = log_columns(t, rows, INPUTS, OUTPUTS, args.noise, args.seed)
@@ -152,9 +152,9 @@ def run_four_wheel(args) -> int:
     if args.out is not None:
         write_log(args.out, columns, meta)
     if args.json is not None:
-        _write_json(args.json, summary)
+        write_json(args.json, summary)
     if args.plot is not None:
-        _plot(args.plot, columns, f"four-wheel: {program}", _PANELS)
+        plot_run(args.plot, columns, f"four-wheel: {program}", _PANELS)
     if not args.quiet:
         print(f"simulate: {len(t)} rows, {duration:g} s, x {summary['distance_m']:+.3f} m, "
               f"y {summary['lateral_m']:+.3f} m, max |yaw rate| "
