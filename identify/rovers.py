@@ -10,8 +10,8 @@ The fit (data.py, problem.py, fit.py, cli.py, report.py) is written once against
   states that enter the dynamics), `state_from_vector` / `vector_from_state` to and from the
   model's state, and `continuity_scale` per component;
 - `guess_states(log, starts, params, terrain)`: candidate first guesses (K, S, N) of segment
-  start states from the measured columns and the terrain they were recorded on (the fit keeps per segment the candidate that explains
-  it best);
+  start states from the measured columns and the terrain they were recorded on (the fit
+  keeps per segment the candidate that explains it best);
 - `inputs` (the log columns replayed as the held command, in command order), `outputs` (the
   log columns the model predicts; a fit compares those a log has), `default_fit`, and `log_kind`
   (what `rover_jax.logs.read_log` and the simulator's metadata "rover" call it).

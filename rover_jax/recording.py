@@ -16,6 +16,7 @@ import functools
 import json
 import math
 import os
+import sys
 import time
 
 import jax
@@ -27,8 +28,8 @@ from .logs import si_unit
 from .rollout import PLANAR, Inputs, rollout
 from .statics import static_equilibrium
 
-__all__ = ["CHUNK_SECONDS", "run_intervals", "uniform_schedule", "replay_schedule",
-           "log_metadata", "log_columns", "write_json", "plot_run"]
+__all__ = ["CHUNK_SECONDS", "run_intervals", "run_with_progress", "uniform_schedule",
+           "replay_schedule", "log_metadata", "log_columns", "write_json", "plot_run"]
 
 # Simulated time per jitted chunk (progress granularity).
 CHUNK_SECONDS = 2.0
@@ -83,6 +84,28 @@ def run_intervals(params, terrain, state0, t, dt, u, *, substeps: int, scheme: s
             done = min((c + 1) * chunk, K)
             progress(done, K, time.perf_counter() - start)
     return {k: np.concatenate([p[k] for p in pieces])[:K].astype(np.float64) for k in pieces[0]}
+
+
+def run_with_progress(params, terrain, state0, t, dt, u, *, substeps: int, scheme: str,
+                      duration: float, quiet: bool, policy=None, rover=PLANAR):
+    """`run_intervals` in chunks of CHUNK_SECONDS of log time, with a line on stderr after
+    each chunk unless `quiet`. Returns (the channels, the wall time [s])."""
+    chunk = max(1, int(round(CHUNK_SECONDS / float(np.median(dt)))))
+    show = (not quiet) and t.size > chunk
+    shown = []
+
+    def progress(done, total, elapsed):
+        # The last chunk may hold only the final row (the state at t = duration), which
+        # advances no simulated time: its line would repeat the one before.
+        line = f"simulate: {float(t[done - 1] - t[0]):.1f}/{duration:.1f} s simulated"
+        if show and line not in shown:
+            shown.append(line)
+            print(f"{line} ({elapsed:.1f} s)", file=sys.stderr, flush=True)
+
+    wall = time.perf_counter()
+    rows = run_intervals(params, terrain, state0, t, dt, u, substeps=substeps, scheme=scheme,
+                         chunk=chunk, policy=policy, progress=progress, rover=rover)
+    return rows, time.perf_counter() - wall
 
 
 # ---------------------------------------------------------------------------------------------

@@ -18,7 +18,6 @@ import argparse
 import math
 import os
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
@@ -29,8 +28,8 @@ from .extras import require
 from .logs import LOG_FORMATS, PLANAR_INPUTS, PLANAR_OUTPUTS, read_log, write_log
 from .params import PARAM_NAMES, PRESETS, parse_assignments, preset, to_dict
 from .rollout import initial_state
-from .recording import (CHUNK_SECONDS, log_columns, log_metadata, plot_run, replay_schedule,
-                        run_intervals, uniform_schedule, write_json)
+from .recording import (log_columns, log_metadata, plot_run, replay_schedule, run_with_progress,
+                        uniform_schedule, write_json)
 from .terrain import TERRAIN_KINDS, parse_terrain_spec
 
 # Arm PD servo about the reference angle (docs/model.md has no arm controller for open-loop runs):
@@ -264,25 +263,9 @@ def run(args) -> int:
                          f"got {float(dts.max()):g} s")
 
     state0 = initial_state(params, args.v0)
-    per_chunk_s = float(np.median(dts))
-    chunk = max(1, int(round(CHUNK_SECONDS / per_chunk_s)))
-    show = (not args.quiet) and t.size > chunk
-
-    shown = []
-
-    def progress(done, total, elapsed):
-        # The last chunk may hold only the final row (the state at t = duration), which
-        # advances no simulated time: its line would repeat the one before.
-        line = f"simulate: {float(t[done - 1] - t[0]):.1f}/{duration:.1f} s simulated"
-        if show and line not in shown:
-            shown.append(line)
-            print(f"{line} ({elapsed:.1f} s)", file=sys.stderr, flush=True)
-
-    wall = time.perf_counter()
-    rows = run_intervals(params, terrain, state0, t, dts, u, substeps=substeps, scheme=args.scheme, chunk=chunk,
-                         policy=_arm_servo if servo else None,
-                         progress=progress)
-    wall = time.perf_counter() - wall
+    rows, wall = run_with_progress(params, terrain, state0, t, dts, u, substeps=substeps,
+                                   scheme=args.scheme, duration=duration, quiet=args.quiet,
+                                   policy=_arm_servo if servo else None)
 
     columns, noise_std = log_columns(t, rows, PLANAR_INPUTS, PLANAR_OUTPUTS, args.noise,
                                      args.seed)

@@ -13,15 +13,14 @@ from __future__ import annotations
 
 import math
 import sys
-import time
 
 import jax.numpy as jnp
 import numpy as np
 
 from ..errors import UsageError
 from ..logs import read_log, write_log
-from ..recording import (CHUNK_SECONDS, log_columns, log_metadata, plot_run, replay_schedule,
-                         run_intervals, uniform_schedule, write_json)
+from ..recording import (log_columns, log_metadata, plot_run, replay_schedule, run_with_progress,
+                         uniform_schedule, write_json)
 from ..terrain import parse_terrain_spec
 from .model import WHEELS
 from .params import parse_assignments, preset, to_dict
@@ -125,24 +124,9 @@ def run_four_wheel(args) -> int:
                 f" steer {steer[0]:g},{steer[1]:g}" if args.steer is not None else "")
 
     state0 = initial_state(params, args.v0)
-    chunk = max(1, int(round(CHUNK_SECONDS / float(np.median(dts)))))
-    show = (not args.quiet) and t.size > chunk
-
-    shown = []
-
-    def progress(done, total, elapsed):
-        # The last chunk may hold only the final row (the state at t = duration), which
-        # advances no simulated time: its line would repeat the one before.
-        line = f"simulate: {float(t[done - 1] - t[0]):.1f}/{duration:.1f} s simulated"
-        if show and line not in shown:
-            shown.append(line)
-            print(f"{line} ({elapsed:.1f} s)", file=sys.stderr, flush=True)
-
-    wall = time.perf_counter()
-    rows = run_intervals(params, terrain, state0, t, dts, u, substeps=substeps,
-                         scheme=args.scheme, chunk=chunk, progress=progress,
-                         rover=FOUR_WHEEL)
-    wall = time.perf_counter() - wall
+    rows, wall = run_with_progress(params, terrain, state0, t, dts, u, substeps=substeps,
+                                   scheme=args.scheme, duration=duration, quiet=args.quiet,
+                                   rover=FOUR_WHEEL)
     columns, noise_std = log_columns(t, rows, INPUTS, OUTPUTS, args.noise, args.seed)
 
     truth = to_dict(params)
