@@ -12,9 +12,8 @@ unaffected: the flag only concerns the host platform, and meshes are built over
 `jax.local_devices()` of the default backend.
 
 `prefer_fast_compile` asks XLA's CPU compiler for its FAST_COMPILE preset
-(`--xla_cpu_opt_preset`), which every command sets: on this 2-core machine it compiled the
-reverse-mode gradient of a 200-step rollout in 25-27 s instead of 33 s and ran it no slower,
-and the rollouts ran as fast (`rover-jax bench`, alternating runs; README).
+(`--xla_cpu_opt_preset`), which every command sets: it compiles faster and the programs run
+no slower (docs/design/performance.md).
 """
 
 from __future__ import annotations
@@ -177,10 +176,7 @@ def in_chunks(fn, batched: tuple[bool, ...], chunk: int | None = None):
 
     Why: a step is a chain of a few hundred small fused loops over the batch, each reading
     and writing a handful of arrays of the batch's length; at 512 rovers they stay in a
-    core's 1 MB L2 cache, at 2048 they do not. Measured on the 2-core AMD (float32, dt = 1 ms,
-    batch 4096 over two devices, alternating in one process): the open-loop rollout ran
-    about 1.2x faster with chunks of 512 (chunks of 256 and 1024 within the noise of it);
-    the closed-loop rollout did not change beyond the noise. Results differ from one chunk at
+    core's 1 MB L2 cache, at 2048 they do not (docs/design/performance.md). Results differ from one chunk at
     the Newton tolerance's level only (each chunk's loops stop when its own lanes have
     converged, as each device's do under `per_device`)."""
     chunk = chunk_size() if chunk is None else chunk

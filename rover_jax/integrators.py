@@ -50,15 +50,10 @@ NEWTON_ITERATIONS = 13
 _COUPLING_SWEEPS = 2
 _SWEEP_ITERATIONS = 6
 # Stages 2-3 are traced once (a scan) but unrolled when lowered: XLA on CPU then fuses across
-# them instead of copying the loop carry (the Kinematics pytree) every iteration. Measured on
-# the 2-core machine: a batch-4096 float32 open-loop rollout ran 1.7x faster, and a
-# reverse-mode gradient (batch 8, 50 steps, float64) 1.44x faster.
-# Forward-mode Jacobians are the exception: the identification's (16 tangents over the
-# segments of a 6 s log, float64) compiled in 6.5 s against 8.6 s and ran in 0.385 s against
-# 0.413 s with the stages as a loop, so identification uses `ROLLED_STAGES` (an earlier
-# version of the step had it the other way round: 55 s against 236 s). The coupling sweeps
-# after the first are a Python loop (one with the default two sweeps): a loop primitive of
-# one iteration only adds a level of nesting for every transformation to walk.
+# them instead of copying the loop carry every iteration. Forward-mode Jacobians compile and
+# run faster with the stages as a loop, so identification uses `ROLLED_STAGES`
+# (docs/design/performance.md). The coupling sweeps after the first are a Python loop: a loop
+# primitive of one iteration only adds a level of nesting for every transformation to walk.
 _UNROLL_STAGES = 2
 
 

@@ -91,8 +91,7 @@ def local_terrain(params: Params, ref: StaticRef, terrain: Terrain, qb, guess=No
     taylor = jax.vmap(lambda x: height_taylor(terrain, x))
     # A loop, not unrolled: XLA on CPU would fuse the reads into one kernel and, since each
     # read's gather index comes from the previous read, recompute that chain once per
-    # gathered coefficient. The loop carry keeps one x_c per read (local_terrain 2.7x faster,
-    # measured at batch 4096 float32).
+    # gathered coefficient. The loop carry keeps one x_c per read (docs/design/performance.md).
     def better_contact(_, x_c):
         x_new = A_x + _strut_length(A_x, A_z, ca, sa, R, (x_c,) + taylor(x_c)) * sa
         return x_new.astype(A_x.dtype)  # a float64 terrain under a float32 rover

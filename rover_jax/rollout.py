@@ -67,9 +67,7 @@ class Rover:
 # Reverse mode re-runs an interval from its starting state but keeps the iterates its loops
 # converged to (the spin rates' Newton solves, the contact abscissae: 14 numbers an interval
 # on the planar rover, 16 with the controller's kinematics), so the recomputation skips the
-# loops. Measured (2-core AMD, float32, batch 64, 100 steps, alternating with the code
-# before): the closed-loop gradient 1.03-1.06x faster, the open-loop one 1.06x; a 20 s
-# gradient of 64 rovers needs 0.13 GB, not 0.06.
+# loops, at some memory (docs/design/performance.md).
 _SAVE_SOLVED = jax.checkpoint_policies.save_only_these_names(SOLVED)
 
 
@@ -173,9 +171,7 @@ def rollout(params: Params, terrain: Terrain, state0: State, inputs: Inputs, *,
         if substeps == 1:
             # No scan of length one: inside the checkpointed interval it is one more loop
             # for linearisation, partial evaluation and transposition to walk, and one more
-            # residual stack. Measured (2-core AMD, float32, alternating runs): the batch-64
-            # closed-loop gradient of `rover-jax bench` compiled in 89-90 s against 105-131 s
-            # and cost 5.7-7.0x the forward pass against 8.0-10.8x.
+            # residual stack (docs/design/performance.md).
             state, start = sub((state, start), None)[0]
         else:
             (state, start), _ = jax.lax.scan(sub, (state, start), None, length=substeps)

@@ -2,10 +2,8 @@
 
 Why. XLA on CPU fuses each elementwise producer into every fusion that consumes it, so a
 cosine that feeds a dozen entries of the Jacobian is evaluated once per entry, and its own
-cos and sin are the expensive kind to repeat. Measured on the 2-core machine (float32, batch
-4096, open loop): replacing the kinematics' cosines and sines by a two-term polynomial, as a
-test of their cost alone, made a step 1.34-1.36x faster. `cos_sin` costs a few multiplies and
-adds per call, so repeating it is cheap.
+cos and sin are the expensive kind to repeat; `cos_sin` costs a few multiplies and adds per
+call, so repeating it is cheap (docs/design/performance.md has the measurement).
 
 How. Cody-Waite reduction x = k pi/2 + r with |r| <= pi/4 (pi/2 in two parts, the first with
 trailing zero bits, so k (pi/2)_1 is exact), Taylor polynomials in r to the dtype's precision,
