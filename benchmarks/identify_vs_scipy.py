@@ -1,4 +1,4 @@
-"""Issue 4's benchmark: our default fit of the example log against the same fit by
+"""Our default fit of the example log against the same fit by
 `scipy.optimize.least_squares` with finite-difference Jacobians, measured in one run.
 
     python benchmarks/identify_vs_scipy.py                 # the whole example log (20 s)
