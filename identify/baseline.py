@@ -6,7 +6,7 @@ Same problem, by construction: `fit_logs` itself runs (same segments, chain cuts
 weights, train / validation split, unknowns = log-parameters and segment initial states,
 continuation on the continuity weight, noise second pass when the log states no noise, the
 states-only validation refit and the Gauss-Newton uncertainty), with only its solver
-replaced for the duration of the call. The replacement evaluates the residual vector through
+replaced (`fit_logs(..., solver=...)`). The replacement evaluates the residual vector through
 the same compiled JAX forward model (`Problem.residual`: residuals only, no autodiff) and lets
 SciPy difference it:
 
@@ -41,7 +41,6 @@ returns its partial state (the last accepted iterate), marked `finished=False`.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import time
 
@@ -212,16 +211,6 @@ class _ScipySolver:
                            jacobian=J, residual=np.asarray(out.fun))
 
 
-@contextlib.contextmanager
-def _solver_replaced(solver):
-    saved = fit_mod.levenberg_marquardt
-    fit_mod.levenberg_marquardt = solver
-    try:
-        yield
-    finally:
-        fit_mod.levenberg_marquardt = saved
-
-
 def fit_logs_scipy(logs, jac: str = "sparse", max_seconds: float | None = None,
                    final_max_nfev: int | None = None, progress=None, ftol: float = FTOL,
                    xtol: float = XTOL, gtol: float = GTOL, least_squares_options=None,
@@ -240,13 +229,12 @@ def fit_logs_scipy(logs, jac: str = "sparse", max_seconds: float | None = None,
                           dict(ftol=ftol, xtol=xtol, gtol=gtol), dict(least_squares_options or {}))
     fit_kwargs.pop("progress", None)
     result, finished, message = None, True, "finished"
-    with _solver_replaced(solver):
-        try:
-            result = fit_mod.fit_logs(logs, progress=None, **fit_kwargs)
-        except _Stopped as stop:
-            finished = False
-            message = f"did not finish in {max_seconds:g} s"
-            x = stop.x
+    try:
+        result = fit_mod.fit_logs(logs, progress=None, solver=solver, **fit_kwargs)
+    except _Stopped as stop:
+        finished = False
+        message = f"did not finish in {max_seconds:g} s"
+        x = stop.x
     seconds = time.perf_counter() - t0
     if solver.calls == 0:
         raise RuntimeError("identify.baseline: fit_logs never called the replaced solver "

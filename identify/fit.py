@@ -179,14 +179,17 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
              scheme: str = "imex", progress: Callable | None = None,
              stage: Callable | None = None,
              chain_seconds: float = 4.0, rover: "str | RoverID | None" = None,
-             channels: tuple[str, ...] | None = None) -> FitResult:
+             channels: tuple[str, ...] | None = None,
+             solver: Callable | None = None) -> FitResult:
     """Fit `fit` parameters to `logs`; every other parameter stays at preset + overrides.
 
     rover: "planar", "four-wheel" (identify/rovers.py), or None: the rover the logs'
     metadata names (planar if none). fit None: the rover's default list. channels: the
     measured columns compared (default: every column of the logs the rover's model predicts).
     progress(iteration, cost): after every Levenberg-Marquardt iteration; stage(text): when a
-    stage of the fit begins ("continuation 1/3 ...", "final least squares").
+    stage of the fit begins ("continuation 1/3 ...", "final least squares"). solver: what
+    runs each least-squares solve of method "lm", with the signature of
+    `solvers.levenberg_marquardt` (the default; identify/baseline.py passes SciPy's).
     """
     t_start = time.perf_counter()
     if not jax.config.jax_enable_x64:
@@ -297,9 +300,9 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
 
     def solve(x_init, free, rows, iters, robust=False):
         if method == "lm":
-            return levenberg_marquardt(rj_huber if robust else rj, res_huber if robust else res,
-                                       x_init, free, rows, max_iter=iters,
-                                       progress=progress, lower=lower, upper=upper)
+            lm = solver or levenberg_marquardt
+            return lm(rj_huber if robust else rj, res_huber if robust else res, x_init, free,
+                      rows, max_iter=iters, progress=progress, lower=lower, upper=upper)
         if method == "lbfgs":
             f = rj_huber if robust else rj
 
