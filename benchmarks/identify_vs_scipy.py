@@ -75,7 +75,6 @@ def main(argv=None) -> int:
 
     jax.config.update("jax_enable_x64", True)
     from identify import baseline
-    from identify import problem as problem_mod
     from identify.fit import fit_logs
 
     seconds = args.seconds if args.seconds is not None else (QUICK_SECONDS if args.quick else None)
@@ -111,10 +110,9 @@ def main(argv=None) -> int:
     # afresh, since our fit compiled it beside its Jacobian program and keeps it
     # (identify.problem._programs), so a first call would find it compiled.
     x = ours.x
-    program_args = problem._args(x[:P], x[P:].reshape(S, -1))
     jax.clear_caches()  # else JAX hands back the executable it compiled for our fit
     t0 = time.perf_counter()
-    problem_mod._outputs_jit.lower(*program_args, **problem._static).compile()
+    problem.lower_outputs(x[:P], x[P:].reshape(S, -1))[0].compile()
     fwd_compile = time.perf_counter() - t0
     problem.residual(x[:P], x[P:].reshape(S, -1))
     t1 = time.perf_counter()

@@ -157,6 +157,13 @@ class Problem:
         return (jnp.asarray(theta), jnp.asarray(states), jnp.asarray(self.ref_values),
                 self.base, terrains, inputs, u_sample)
 
+    def lower_outputs(self, theta, states):
+        """The forward model's program (every segment's outputs and end state) lowered at this
+        point, not compiled, and the arguments its compiled form takes: `lowered.compile()`
+        measures its compilation afresh, `lowered.compile()(*args)` runs it."""
+        args = self._args(theta, states)
+        return _outputs_jit.lower(*args, **self._static), args
+
     def _outputs(self, theta, states):
         args = self._args(theta, states)
         return _programs(args, self._static)[0](*args)

@@ -91,6 +91,18 @@ def test_slot_rollouts_are_the_full_problem_rows_and_their_jacobians(ours):
                 slots is few, np.abs(J_s[m] - J_ad).max(axis=0) / scale)
 
 
+def test_the_lowered_forward_program_computes_the_predictions(ours):
+    """`Problem.lower_outputs` (the benchmark compiles it afresh to time the forward model)
+    is the program the fit evaluates."""
+    p = ours.problem
+    theta, states = ours.x[:p.P], ours.x[p.P:].reshape(p.S, -1)
+    lowered, args = p.lower_outputs(theta, states)
+    pred, end = lowered.compile()(*args)
+    want_pred, want_end = p.predictions(theta, states)
+    np.testing.assert_allclose(np.asarray(pred), want_pred, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(end), want_end, rtol=1e-12, atol=1e-12)
+
+
 def test_our_optimum_is_the_optimum_of_the_fd_problem(ours):
     """SciPy (trf, grouped 2-point differences of the same compiled residual) started at
     our optimum finds nothing materially better: the two solvers share the optimum.
