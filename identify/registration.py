@@ -45,13 +45,18 @@ _SPEED_SLACK = 0.3
 _OFFSET_SPANS = ((0.02, 0.0025), (0.003, 0.0005))
 
 _NEEDED = ("z", "pitch", "susp_f", "susp_r", "omega_f", "omega_r")
+# Samples per compiled evaluation of the deflections.
+_BLOCK = 32
 
 
 def register(log, params, terrain) -> np.ndarray | None:
-    """X at every sample of `log` (n,), or None where the log lacks the channels it needs
-    (z, pitch, both deflections and both spin rates) or has a position already."""
+    """X at every sample of `log` (n,), or None where the log has a position or forward speed
+    already, or lacks the channels it needs (z, pitch, both deflections and both spin rates,
+    every sample finite)."""
     cols, t = log.columns, log.t
     if "x" in cols or "vx" in cols or any(c not in cols for c in _NEEDED):
+        return None
+    if not all(np.all(np.isfinite(cols[c])) for c in _NEEDED + (("arm",) if "arm" in cols else ())):
         return None
     step = max(1, int(round(_INTERVAL / float(np.median(np.diff(t))))))
     at = np.arange(0, len(t), step)
@@ -74,6 +79,8 @@ def register(log, params, terrain) -> np.ndarray | None:
                      1.0 + float(np.sum(ahead * dt)) + _CELL, _CELL)
 
     predicted = _deflections(params, terrain, grid, pose[0], pose[1], arm)  # (n, G, 2)
+    # The deflection's noise and the chassis height's (pitch adds little over half a
+    # wheelbase at these noise levels, and the floor covers it).
     noise = np.array([np.hypot(difference_noise(t, cols[f"susp_{w}"]),
                                difference_noise(t, cols["z"])) for w in ("f", "r")])
     scale = np.maximum(_SCALE_FLOOR, _SCALE_MARGIN * noise)
@@ -87,7 +94,7 @@ def register(log, params, terrain) -> np.ndarray | None:
     best = (np.inf, base)
     for a in ticks:
         trial = base + np.stack([np.full(ticks.size, a), ticks], 1)
-        total = _viterbi(_sample_costs(predicted, measured, trial, scale, valid), bounds)[-1]
+        total = _viterbi(predicted, measured, trial, scale, valid, bounds)
         k = int(np.argmin(total.min(axis=-1)))
         if total[k].min() < best[0]:
             best = (float(total[k].min()), trial[k])
@@ -96,10 +103,10 @@ def register(log, params, terrain) -> np.ndarray | None:
     for w in (0, 1):
         trial = np.repeat(offsets[None], ticks.size, 0)
         trial[:, w] += ticks
-        total = _viterbi(_sample_costs(predicted, measured, trial, scale, valid), bounds)[-1]
+        total = _viterbi(predicted, measured, trial, scale, valid, bounds)
         offsets = trial[int(np.argmin(total.min(axis=-1)))]
-    costs = _sample_costs(predicted, measured, offsets[None], scale, valid)[:, :, :]
-    D = _viterbi(costs, bounds)[:, 0]
+    D = np.empty((len(at), grid.size))
+    _viterbi(predicted, measured, offsets[None], scale, valid, bounds, table=D)
     path = np.zeros(len(at), int)
     path[-1] = int(np.argmin(D[-1]))
     for i in range(len(at) - 1, 0, -1):
@@ -110,23 +117,37 @@ def register(log, params, terrain) -> np.ndarray | None:
 
 
 def _deflections(params, terrain, grid, z, pitch, arm):
-    """Both struts' deflections at every (sample, grid X): (n, G, 2)."""
+    """Both struts' deflections at every (sample, grid X): (n, G, 2), evaluated in blocks of
+    samples so that the kinematics' intermediates stay small for a long log."""
     ref = PLANAR.reference(params)
     surface = prepare(terrain)
+    n = len(z)
+    out = np.empty((n, grid.size, 2))
+    pad = (-n) % _BLOCK
+    z, pitch, arm = (np.concatenate([a, np.repeat(a[-1:], pad)]) for a in (z, pitch, arm))
+    X = jnp.asarray(grid)
+    for k in range(0, n, _BLOCK):
+        block = _block_deflections(params, ref, surface, X, jnp.asarray(z[k:k + _BLOCK]),
+                                   jnp.asarray(pitch[k:k + _BLOCK]),
+                                   jnp.asarray(arm[k:k + _BLOCK]))
+        out[k:k + _BLOCK] = np.asarray(block)[:min(_BLOCK, n - k)]
+    return out
 
+
+@jax.jit
+def _block_deflections(params, ref, surface, grid, z, pitch, arm):
     def one(x, zi, pi, ai):
         q = jnp.stack([x, zi, pi, ai, jnp.zeros_like(x), jnp.zeros_like(x)])
         return model.kinematics(params, ref, surface, q, jnp.zeros(6, q.dtype)).compression
 
-    per_sample = jax.jit(jax.vmap(jax.vmap(one, in_axes=(0, None, None, None)),
-                                  in_axes=(None, 0, 0, 0)))
-    return np.asarray(per_sample(jnp.asarray(grid), jnp.asarray(z), jnp.asarray(pitch),
-                                 jnp.asarray(arm)))
+    return jax.vmap(jax.vmap(one, in_axes=(0, None, None, None)),
+                    in_axes=(None, 0, 0, 0))(grid, z, pitch, arm)
 
 
 def _sample_costs(predicted, measured, offsets, scale, valid):
-    """(K, n, G) robust costs of every sample at every X, for K offset pairs."""
-    r = (predicted[None] - measured[None, :, None, :] - offsets[:, None, None, :]) / scale
+    """(K, G) robust costs of one sample at every X, for K offset pairs: predicted (G, 2),
+    measured (2,), valid (G,)."""
+    r = (predicted[None] - measured - offsets[:, None, :]) / scale
     c = np.sum(np.minimum(r * r, _ROBUST_CAP), axis=-1)
     return np.where(valid[None], c, 2 * _ROBUST_CAP)
 
@@ -146,13 +167,18 @@ def _window_min(D, lo, hi):
     return np.minimum(right[..., :G], left[..., w - 1:w - 1 + G])
 
 
-def _viterbi(costs, bounds):
-    """Cumulative best-path costs (n, K, G) of per-sample costs (K, n, G) for K offset pairs,
-    a step from sample i-1 to i moving between bounds[i-1] cells."""
-    K, n, G = costs.shape
-    D = np.empty((n, K, G))
-    D[0] = costs[:, 0]
+def _viterbi(predicted, measured, offsets, scale, valid, bounds, table=None):
+    """The best paths' total costs (K, G) ending in each cell, for K offset pairs, a step
+    from sample i-1 to i moving between bounds[i-1] cells. table (n, G): filled with the
+    cumulative costs (K = 1), for the backtrack."""
+    n = predicted.shape[0]
+    D = _sample_costs(predicted[0], measured[0], offsets, scale, valid[0])
+    if table is not None:
+        table[0] = D[0]
     for i in range(1, n):
         lo, hi = bounds[i - 1]
-        D[i] = _window_min(D[i - 1], int(lo), int(hi)) + costs[:, i]
+        D = (_window_min(D, int(lo), int(hi))
+             + _sample_costs(predicted[i], measured[i], offsets, scale, valid[i]))
+        if table is not None:
+            table[i] = D[0]
     return D

@@ -122,7 +122,8 @@ def _planar_guess(log, starts: np.ndarray, params, terrain) -> np.ndarray:
     measured rate the slope of its position serves, without either the rate is zero (z,
     pitch: the suspension's fast modes settle within a segment anyway). The forward speed
     without x or vx comes from a wheel assumed rolling, and X from that speed integrated from
-    0 at the log's start. A wheel's spin rate is either rolling without slip at that speed
+    0 at the log's start, with offsets over its drift; one more X candidate is matched to the
+    terrain under the struts (identify/registration.py), which holds after a spin-out. A wheel's spin rate is either rolling without slip at that speed
     (a good start in the linear tyre range, where a spin rate's noise alone can mean a
     saturated slip at low speed) or its smoothed measurement (a wheel spinning out); every
     combination is a candidate, and the states-only fit keeps per segment the one that
