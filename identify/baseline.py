@@ -86,15 +86,15 @@ class _Stopped(Exception):
 
 
 def _problem_of(fn, depth: int = 3):
-    """(the `Problem` behind one of fit_logs' residual-and-Jacobian functions, False): found
-    through the closures (the Huber wrapper closes over the plain function)."""
+    """The `Problem` behind one of fit_logs' residual-and-Jacobian functions, found through
+    the closures (the Huber wrapper closes over the plain function)."""
     for cell in getattr(fn, "__closure__", None) or ():
         try:
             obj = cell.cell_contents
         except ValueError:
             continue
         if hasattr(obj, "residual") and hasattr(obj, "residual_and_jacobian") and hasattr(obj, "P"):
-            return obj, False
+            return obj
         if callable(obj) and depth > 0:
             try:
                 return _problem_of(obj, depth - 1)
@@ -147,15 +147,12 @@ class _ScipySolver:
         from scipy.optimize import least_squares
 
         self.calls += 1
-        # A states-only sub-problem (segment restarts, the validation refit) has its own
-        # few unknowns and rows: SciPy solves it with dense differences, as a user would.
-        problem, states_only = _problem_of(rj)
+        problem = _problem_of(rj)
         self.problem = problem
         x_full = np.array(x0, dtype=float)
         free = np.asarray(free)
         rows = np.arange(len(residual(x_full))) if rows is None else np.asarray(rows)
-        if not states_only:  # last_x is the full unknown vector of the last full solve
-            self.last_x = x_full.copy()
+        self.last_x = x_full.copy()  # the full unknown vector of the last solve
         if time.perf_counter() > self.deadline:
             raise _Stopped(self.last_x)
 
@@ -172,10 +169,9 @@ class _ScipySolver:
 
         def callback(intermediate_result):
             self._stage_nit = int(intermediate_result.nit)
-            if not states_only:
-                x = x_full.copy()
-                x[free] = intermediate_result.x
-                self.last_x = x
+            x = x_full.copy()
+            x[free] = intermediate_result.x
+            self.last_x = x
             if self.progress is not None:
                 self.progress(self.nit + int(intermediate_result.nit),
                               float(intermediate_result.cost))
@@ -187,7 +183,7 @@ class _ScipySolver:
         kw = dict(jac="2-point", method="trf", x_scale="jac", max_nfev=max_nfev,
                   callback=callback, **self.tols)
         kw.update(self.extra)
-        if self.jac == "sparse" and not states_only:
+        if self.jac == "sparse":
             kw["jac_sparsity"] = jacobian_sparsity(problem, rows, free)
         try:
             out = least_squares(fun, x_full[free], **kw)
@@ -195,8 +191,7 @@ class _ScipySolver:
             raise _Stopped(self.last_x) from None
         x = x_full.copy()
         x[free] = out.x
-        if not states_only:
-            self.last_x = x
+        self.last_x = x
         nit = self._stage_nit
         self.nit += nit
         self.njev += int(out.njev or 0)

@@ -410,17 +410,22 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
         # A held-out segment still far from its samples starts again where the fitted model
         # carries the segment before it: its place on the terrain and its wheels' spin then
         # come from the fit, not from the measurements alone (a log without a position).
+        # The end states are rolled out again only after a segment's states changed.
+        end = None
         for v in val:
             prev = v - 1
             if (prev < 0 or seg.log_index[prev] != seg.log_index[v]
                     or not held_rms[v] > _RESTART_RMS):
                 continue
+            if end is None:
+                end = problem.predictions(theta, held)[1]
             trial = held.copy()
-            trial[v] = problem.predictions(theta, held)[1][prev]
+            trial[v] = end[prev]
             chained = fit_segment_states(problem, theta, trial, [v], _VALIDATION_ITERATIONS)
             state_evaluations += chained.iterations
             if chained.rms[v] < held_rms[v]:
                 held[v], held_rms[v] = chained.states[v], chained.rms[v]
+                end = None
         x = np.concatenate([theta, held.ravel()])
         pred, _ = problem.predictions(x[:P], x[P:].reshape(S, N))
         m = seg.mask & validation[:, None, None]
@@ -469,15 +474,12 @@ def _huber(rj, res, k):
     """Wraps (x -> (r, J), x -> r) into (x -> (phi(r), phi'(r) J), x -> phi(r)), phi the
     Huber transform of the residuals (identify/solvers.py `huber_residuals`)."""
 
-    def phi(r):
-        return huber_residuals(r, k)
-
     def f(x):
         r, J = rj(x)  # a fresh J: scaled in place
-        p, d = phi(r)
+        p, d = huber_residuals(r, k)
         return p, scale_rows(J, d)
 
-    return f, lambda x: phi(res(x))[0]
+    return f, lambda x: huber_residuals(res(x), k)[0]
 
 
 def _rms(pred, y, mask, channels):

@@ -123,9 +123,10 @@ def _planar_guess(log, starts: np.ndarray, params, terrain) -> np.ndarray:
     pitch: the suspension's fast modes settle within a segment anyway). The forward speed
     without x or vx comes from a wheel assumed rolling, and X from that speed integrated from
     0 at the log's start, with offsets over its drift; one more X candidate is matched to the
-    terrain under the struts (identify/registration.py), which holds after a spin-out. A wheel's spin rate is either rolling without slip at that speed
-    (a good start in the linear tyre range, where a spin rate's noise alone can mean a
-    saturated slip at low speed) or its smoothed measurement (a wheel spinning out); every
+    terrain under the struts (identify/registration.py), which holds after a spin-out. A
+    wheel's spin rate is either rolling without slip at that speed (a good start in the
+    linear tyre range, where a spin rate's noise alone can mean a saturated slip at low
+    speed) or its smoothed measurement (a wheel spinning out); every
     combination is a candidate, and the states-only fit keeps per segment the one that
     explains the segment best (identify/segment_states.py).
     """
@@ -174,7 +175,7 @@ def _planar_guess(log, starts: np.ndarray, params, terrain) -> np.ndarray:
         # its own speed.
         matched = register(log, params, terrain)
     pairs = [(x0, sp) for x0 in positions for sp in speeds]
-    if "x" not in cols and matched is not None:
+    if matched is not None:
         pairs.append((matched[starts], local_quadratic(t, matched, starts, _SLOPE_WINDOW)[1]))
     out = []
     for x0, speed in pairs:

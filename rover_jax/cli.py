@@ -13,6 +13,10 @@ import importlib
 import sys
 import traceback
 
+# Every bad-input error of the library derives from InputError; main() prints it as one line
+# and exits with status 2. UsageError stays importable from here too.
+from .errors import InputError, UsageError  # noqa: F401
+
 # Commands whose work is a batch of rollouts (identify: its segments): they get one CPU
 # device per core (`rover_jax.devices`), asked for before JAX starts.
 BATCH_COMMANDS = ("bench", "identify", "tune", "sweep", "montecarlo")
@@ -30,10 +34,6 @@ SUBCOMMAND_MODULES = (
     "rover_jax.bench",
 )
 
-
-# Every bad-input error of the library derives from InputError (rover_jax/errors.py); main()
-# prints it as one line and exits with status 2.
-from .errors import InputError, UsageError  # noqa: F401  (UsageError: the public name here too)
 
 
 def _missing(err: ModuleNotFoundError, name: str) -> bool:

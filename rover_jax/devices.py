@@ -176,9 +176,9 @@ def in_chunks(fn, batched: tuple[bool, ...], chunk: int | None = None):
 
     Why: a step is a chain of a few hundred small fused loops over the batch, each reading
     and writing a handful of arrays of the batch's length; at 512 rovers they stay in a
-    core's 1 MB L2 cache, at 2048 they do not (docs/design/performance.md). Results differ from one chunk at
-    the Newton tolerance's level only (each chunk's loops stop when its own lanes have
-    converged, as each device's do under `per_device`)."""
+    core's 1 MB L2 cache, at 2048 they do not (docs/design/performance.md). Results differ
+    from one chunk at the Newton tolerance's level only (each chunk's loops stop when its own
+    lanes have converged, as each device's do under `per_device`)."""
     chunk = chunk_size() if chunk is None else chunk
     if chunk <= 0:
         return fn
