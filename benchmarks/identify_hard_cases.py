@@ -147,7 +147,8 @@ def main(argv=None) -> int:
                    converged=fit and fit["converged"], adequate=fit and fit["adequate"],
                    warnings=fit and fit["warnings"],
                    estimates=fit and {k: v["value"] for k, v in fit["parameters"].items()},
-                   identifiable=fit and {k: v["identifiable"] for k, v in fit["parameters"].items()})
+                   identifiable=fit and {k: v["identifiable"] for k, v in fit["parameters"].items()},
+                   ci95=fit and {k: v["ci95"] for k, v in fit["parameters"].items()})
         with open(args.out, "a") as fh:
             fh.write(json.dumps(rec) + "\n")
         print(f"seed {seed}: {'ok  ' if ok else 'FAIL'} {case['channels']:<17} scale "
@@ -193,6 +194,12 @@ def summary(path: str) -> None:
                 cover[k][0] += not any(f == f"{k} interval misses" for f in r["failures"])
     print("95% interval coverage per parameter:",
           ", ".join(f"{k} {a}/{b}" for k, (a, b) in cover.items()))
+    # An estimate outside tolerance whose interval still covers the truth is a log that
+    # determines the parameter less precisely than the tolerance asks (the interval says so);
+    # one whose interval misses is a fit that claims more than it has.
+    limited = sum(bool(r["failures"]) and all(" off " in f for f in r["failures"])
+                  for r in recs)
+    print(f"failed only on tolerance, every interval covering the truth: {limited}")
     adequate_wrong = sum(bool(r["converged"]) and not r["ok"] and bool(r["adequate"]) for r in recs)
     print(f"adequate but failed: {adequate_wrong}; converged far above the noise: "
           f"{kinds.get('far above the noise', 0)}")

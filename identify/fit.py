@@ -38,7 +38,7 @@ from .data import build_segments, check_logs, terrain_for_log
 from .jacobian import gram, restrict, rmatvec, scale_rows
 from .problem import Problem
 from .rovers import RoverID
-from .segment_states import fit_segment_states, initial_states, segment_rms
+from .segment_states import chain_from_previous, initial_states, segment_rms
 from .signals import autocorrelation, difference_noise, integrated_autocorrelation_time
 from .solvers import column_floor, huber_residuals, levenberg_marquardt, optax_then_lbfgs
 from .uncertainty import Uncertainty, gauss_newton_uncertainty
@@ -70,6 +70,8 @@ _HUBER_K = 3.0
 # (whose Gauss-Newton covariance is the reported uncertainty) runs from there.
 _RESTART_RMS = 2.0
 _RESTART_ITERATIONS = 8
+# Rounds of restarts and least squares at most (see step 3 of fit_logs).
+_RESTART_ROUNDS = 3
 # --method lbfgs: L-BFGS iterations per Levenberg-Marquardt iteration of a stage's budget
 # (an L-BFGS iteration learns one curvature pair; an LM iteration solves the Gauss-Newton
 # model exactly).
@@ -338,29 +340,51 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
         history += result.history
         x_start = result.x
 
-    # 3. Restarts: a training segment still far from its samples is refitted from each of
-    # its candidate guesses with the current parameters; the best restart is kept where it
-    # fits that segment better.
-    restarted = []
-    theta = x_start[:P]
-    states = x_start[P:].reshape(S, N).copy()
-    rms_seg = segment_rms(problem, theta, states)
-    bad = np.nonzero((rms_seg > _RESTART_RMS) & ~validation)[0]
-    if bad.size:
-        say(f"restarting {bad.size} segment(s) from their guesses")
-        out = initial_states(problem, theta, seg.state_candidates, bad, _RESTART_ITERATIONS,
-                             huber_k=_HUBER_K, restart_rms=_RESTART_RMS, states=states)
-        state_evaluations += out.iterations
-        for s_ in bad[out.rms[bad] < rms_seg[bad]]:
-            states[s_] = out.states[s_]
-            restarted.append((int(s_), float(rms_seg[s_]), float(out.rms[s_])))
-        x_start = np.concatenate([theta, states.ravel()])
-
-    # 4. Plain least squares from there: its Gauss-Newton covariance is the reported one.
-    say("final least squares")
-    result = solve(x_start, free_train, train_rows, max_iter)
-    iterations += result.iterations
-    history += result.history
+    # 3. Restarts, then 4. plain least squares, in rounds. A training segment still far from
+    # its samples is refitted from each of its candidate guesses with the current
+    # parameters, and then from where the model carries the segment before it; the better
+    # start is kept. Least squares then runs from there; its Gauss-Newton covariance is the
+    # reported one. With parameters far off, a restart places only some segments (on a log
+    # without a position, the model rolled on is the only guess of where the rover is); the
+    # next round, from the better parameters, places more. Rounds stop when no segment
+    # moves or the cost does not fall.
+    restarted: dict = {}
+    result = None
+    for round_ in range(_RESTART_ROUNDS):
+        theta = x_start[:P]
+        states = x_start[P:].reshape(S, N).copy()
+        rms_seg = segment_rms(problem, theta, states)
+        bad = np.nonzero((rms_seg > _RESTART_RMS) & ~validation)[0]
+        moved = []
+        if bad.size:
+            say(f"restarting {bad.size} segment(s) from their guesses")
+            out = initial_states(problem, theta, seg.state_candidates, bad, _RESTART_ITERATIONS,
+                                 huber_k=_HUBER_K, restart_rms=_RESTART_RMS, states=states)
+            state_evaluations += out.iterations
+            better = bad[out.rms[bad] < rms_seg[bad]]
+            states[better] = out.states[better]
+            rms_now = segment_rms(problem, theta, states)
+            states, rms_now, n_eval, chained = chain_from_previous(
+                problem, theta, states, rms_now, bad, _RESTART_RMS, _RESTART_ITERATIONS,
+                _HUBER_K)
+            state_evaluations += n_eval
+            moved = sorted(set(better.tolist()) | set(chained))
+            for s_ in moved:
+                first_rms = restarted.get(s_, (rms_seg[s_],))[0]
+                restarted[s_] = (float(first_rms), float(rms_now[s_]))
+        if result is not None and not moved:
+            break
+        say("final least squares" if round_ == 0 else
+            f"final least squares (round {round_ + 1})")
+        trial = solve(np.concatenate([theta, states.ravel()]), free_train, train_rows,
+                      max_iter)
+        iterations += trial.iterations
+        history += trial.history
+        if result is not None and not trial.cost < result.cost:
+            break
+        result = trial
+        x_start = result.x
+    restarted = [(s_, a, b) for s_, (a, b) in sorted(restarted.items())]
     if not noise_known:
         # Second pass: noise levels from the residual RMS of each channel (the right weights
         # for a right model; the verdict judges the residuals against the samples' own noise).
@@ -408,24 +432,10 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
         state_evaluations += out.iterations
         held, held_rms = out.states, out.rms
         # A held-out segment still far from its samples starts again where the fitted model
-        # carries the segment before it: its place on the terrain and its wheels' spin then
-        # come from the fit, not from the measurements alone (a log without a position).
-        # The end states are rolled out again only after a segment's states changed.
-        end = None
-        for v in val:
-            prev = v - 1
-            if (prev < 0 or seg.log_index[prev] != seg.log_index[v]
-                    or not held_rms[v] > _RESTART_RMS):
-                continue
-            if end is None:
-                end = problem.predictions(theta, held)[1]
-            trial = held.copy()
-            trial[v] = end[prev]
-            chained = fit_segment_states(problem, theta, trial, [v], _VALIDATION_ITERATIONS)
-            state_evaluations += chained.iterations
-            if chained.rms[v] < held_rms[v]:
-                held[v], held_rms[v] = chained.states[v], chained.rms[v]
-                end = None
+        # carries the segment before it (identify/segment_states.py).
+        held, held_rms, n_eval, _ = chain_from_previous(problem, theta, held, held_rms, val,
+                                                        _RESTART_RMS, _VALIDATION_ITERATIONS)
+        state_evaluations += n_eval
         x = np.concatenate([theta, held.ravel()])
         pred, _ = problem.predictions(x[:P], x[P:].reshape(S, N))
         m = seg.mask & validation[:, None, None]

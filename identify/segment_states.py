@@ -185,3 +185,34 @@ def initial_states(problem, theta, candidates: np.ndarray, segments=None, max_it
         fit.states[better] = multi.states[better]
         fit.rms[better] = multi.rms[better]
     return StatesFit(states=fit.states, rms=fit.rms, iterations=evaluations)
+
+
+def chain_from_previous(problem, theta, states, rms, segments, threshold: float,
+                        max_iter: int = 10, huber_k: float | None = None):
+    """Each of `segments` (in time order) still above `threshold` [noise std] refitted once
+    more, started at the end state the model `theta` carries the segment before it (of the
+    same log) to. Its place on the terrain and its wheels' spin then come from the model
+    rolled on from a segment that fits, not from the measurements alone: what a log without
+    a position needs after a stretch the guesses cannot place. Returns the states, their
+    RMS (both updated where the chained start fits better), the number of Jacobian
+    evaluations and the segments changed. The end states are rolled out again only after a
+    change."""
+    states = np.array(states, dtype=float)
+    rms = np.array(rms, dtype=float)
+    log_index = problem.seg.log_index
+    end, evaluations, changed = None, 0, []
+    for v in sorted(int(s) for s in segments):
+        prev = v - 1
+        if prev < 0 or log_index[prev] != log_index[v] or not rms[v] > threshold:
+            continue
+        if end is None:
+            end = problem.predictions(theta, states)[1]
+        trial = states.copy()
+        trial[v] = end[prev]
+        out = fit_segment_states(problem, theta, trial, [v], max_iter, huber_k)
+        evaluations += out.iterations
+        if out.rms[v] < rms[v]:
+            states[v], rms[v] = out.states[v], out.rms[v]
+            changed.append(v)
+            end = None
+    return states, rms, evaluations, changed

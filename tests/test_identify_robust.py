@@ -138,3 +138,29 @@ def test_without_a_position_the_struts_place_the_rover_on_the_terrain(clean):
     # A log with a position needs none.
     assert register(_log(clean, 0.01, 6, False), planar_params.preset("paper"),
                     parse_terrain_spec(TERRAIN)) is None
+
+
+def test_a_segment_far_from_its_samples_starts_again_where_the_model_carries_the_one_before(
+        from_truth):
+    """A segment placed 0.7 m ahead with its front wheel's spin a third of the truth is
+    refitted from the fitted model's end state of the segment before it, and ends as close
+    to its samples as the fit left it; a segment below the threshold is left alone."""
+    from identify.segment_states import chain_from_previous, segment_rms
+
+    pb = from_truth.problem
+    theta = from_truth.x[:pb.P]
+    fitted = from_truth.x[pb.P:].reshape(pb.S, pb.N)
+    at_fit = segment_rms(pb, theta, fitted)
+    v = 5
+    states = fitted.copy()
+    states[v, pb.rover.state_names.index("x")] += 0.7
+    states[v, pb.rover.state_names.index("omega_f")] *= 1.0 / 3.0
+    rms = segment_rms(pb, theta, states)
+    assert rms[v] > 10.0 * at_fit[v]
+    out, out_rms, evaluations, changed = chain_from_previous(pb, theta, states, rms, [2, v],
+                                                             threshold=2.0)
+    print("\nsegment rms at the fit", at_fit[v], "moved", rms[v], "chained", out_rms[v])
+    assert changed == [v] and evaluations > 0
+    assert out_rms[v] < 1.05 * at_fit[v]
+    np.testing.assert_allclose(out_rms[v], segment_rms(pb, theta, out)[v], rtol=1e-9)
+    np.testing.assert_array_equal(out[2], states[2])
