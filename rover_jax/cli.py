@@ -31,7 +31,7 @@ SUBCOMMAND_MODULES = (
     "identify.cli",
     "tune.cli",
     "rover_jax.reproduce",
-    "rover_jax.bench",
+    "bench.cli",
 )
 
 

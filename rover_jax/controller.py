@@ -41,15 +41,13 @@ import jax.numpy as jnp
 
 from . import model
 from .actuators import ForceLoop
-from .devices import per_device, shard_if_divisible
 from .model import State, StaticRef
 from .model import small_matmul as mm
-from .params import Params, paper_params
+from .params import Params
 from .rollout import initial_state, rollout, uniform_inputs
 from .statics import static_equilibrium
 from .terrain import Terrain
-from .terrain import flat as flat_terrain
-from .trajectories import Trajectory, combine, constant, evaluate, polynomial_move
+from .trajectories import Trajectory, evaluate
 
 # Gamma (eq 45, 50): the actuated coordinates (X, theta, psi) of q_b = (X, Z, theta, psi).
 GAMMA = ((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 1.0, 0.0), (0.0, 0.0, 0.0, 1.0))
@@ -505,51 +503,5 @@ def tracking_loss(result: ClosedLoopResult, weights=(1.0, 100.0, 10.0)):
 def lyapunov(gains: Gains, e, ed):
     """Eq 62: V = 1/2 e'^T M_des e' + 1/2 e^T K_p e."""
     return 0.5 * ed @ gains.M_des @ ed + 0.5 * e @ gains.K_p @ e
-
-
-# ---------------------------------------------------------------------------- benchmark
-
-
-def closed_loop_bench_rollout(batch: int, steps: int, dtype=jnp.float32, grad: bool = False):
-    """A jitted closed-loop workload for `rover-jax bench`: `batch` rovers on flat ground, each
-    with its own desired X move (1 to 3 m over 2 s) and z_ee rise, paper gains, dt = 1 ms,
-    `steps` control periods, no records. Returns (fn, args); fn(*args) returns the batch-mean
-    tracking loss, or with grad=True (loss, d loss / d gains) by reverse mode.
-    Throughput = batch * steps / time of fn(*args)."""
-    params = paper_params(dtype=dtype)
-    flat = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), flat_terrain())
-    ref = static_equilibrium(params)
-    s0 = initial_state(params, 0.0, dtype)
-    kin = controller_model(params, ref, flat, s0.q, s0.qd)[0]
-    x0 = task(kin, s0.q, s0.qd)[0]
-    dist = jnp.linspace(1.0, 3.0, batch, dtype=dtype)
-
-    def one_traj(d):
-        zero = jnp.zeros((), dtype)
-        return combine(constant(x0, dtype),
-                       polynomial_move(jnp.zeros(3, dtype), jnp.stack([d, zero, 0.05 * d]),
-                                       jnp.asarray(0.0, dtype), jnp.asarray(2.0, dtype), dtype))
-
-    trajs = jax.vmap(one_traj)(dist)
-    gains = paper_gains(dtype)
-    config = ControllerConfig(T_max=jnp.asarray(DEFAULT_T_MAX, dtype),
-                              friction_use=jnp.asarray(0.9, dtype),
-                              split_damping=jnp.asarray(1.0, dtype))
-    duration = steps * 1e-3
-
-    def losses(g, tr):
-        one = lambda t: tracking_loss(closed_loop_rollout(params, g, flat, t, duration, 1e-3,
-                                                          config=config, record=False, ref=ref))
-        return jax.vmap(one)(tr)
-
-    # Each device runs its slice of the rovers (see rover_jax.devices.per_device).
-    losses = per_device(losses, (False, True))
-    trajs = shard_if_divisible(trajs, batch)
-
-    def loss(g, tr):
-        return jnp.mean(losses(g, tr))
-
-    fn = jax.jit(jax.value_and_grad(loss)) if grad else jax.jit(loss)
-    return fn, (gains, trajs)
 
 

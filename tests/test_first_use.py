@@ -198,12 +198,13 @@ def test_tune_without_matplotlib_writes_gains_and_tables(tmp_path):
 @pytest.mark.skipif(os.environ.get("ROVER_JAX_EXPECT_INSTALLED") != "1",
                     reason="set by CI, which tests the installed wheel")
 def test_tests_run_against_the_installed_package():
+    import bench
     import identify
     import rover_jax
     import tune
 
     site = os.path.realpath(sysconfig.get_paths()["purelib"])
-    for module in (rover_jax, identify, tune):
+    for module in (rover_jax, identify, tune, bench):
         assert os.path.realpath(module.__file__).startswith(site + os.sep), module.__file__
 
 

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 import rover_jax
+from bench.workloads import closed_loop_workload
 
 from _scenarios import FLAT, P, REF, SINE, parabola
 
@@ -186,8 +187,7 @@ def test_reverse_mode_through_the_step_adds_no_pads():
         return jnp.sum(final.q**2) + jnp.sum(final.qd**2)
 
     open_loop = jax.make_jaxpr(jax.grad(final_loss))(_theta(1.0)[:4]).jaxpr
-    fn, args = rover_jax.controller.closed_loop_bench_rollout(batch=2, steps=3,
-                                                              dtype=jnp.float64, grad=True)
+    fn, args = closed_loop_workload(batch=2, steps=3, dtype=jnp.float64, grad=True)
     closed_loop = jax.make_jaxpr(fn)(*args).jaxpr
     assert _loops(open_loop) > 0 and _loops(closed_loop) > 0
     assert _pads_in_loops(open_loop) == 0

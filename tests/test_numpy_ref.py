@@ -6,7 +6,7 @@ import pytest
 import jax
 import jax.numpy as jnp
 
-from rover_jax import _numpy_ref as ref
+from bench import numpy_ref as ref
 from rover_jax.params import paper_params, to_dict
 from rover_jax.rollout import initial_state, rollout, uniform_inputs
 from rover_jax.statics import static_equilibrium

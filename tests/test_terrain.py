@@ -240,7 +240,7 @@ def test_coefficient_table_equals_reads_from_heights_and_hermite_form():
     the same values as reading the heights directly, and the Hermite-basis form of the NumPy
     reference (an independent derivation of the same quintic), also across the grid edges;
     batched, and for gradients with respect to the heights."""
-    from rover_jax._numpy_ref import NpTerrain
+    from bench.numpy_ref import NpTerrain
 
     ters = [T.iso8608("D", 3), T.bump(0.1, 0.3, 2.0, length=8.0, dx=0.02, x_start=-1.0),
             T.sine(0.05, 2.0)]

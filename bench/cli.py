@@ -14,21 +14,17 @@ Measured in one run, for float32 and float64:
 - peak memory of the open-loop gradient for 64 rovers over 20 s at dt = 1 ms, from XLA's compiled
   memory analysis (arguments + outputs + temporaries, in bytes);
 - numpy_steps_per_s: the plain NumPy port of the same model and IMEX step
-  (`rover_jax._numpy_ref`), one rover at a time, and the speed-up of the batched JAX rollout
-  over it.
-Optional parts, measured only when their modules exist:
-- closed_loop: `rover_jax.controller.closed_loop_bench_rollout(batch=B, steps=H,
-  dtype=DTYPE)` must return a callable that runs one batched closed-loop rollout of B rovers
-  over H steps (blocking until done); it is called once to compile, then timed as the open
-  loop;
-- identify_s: `identify.bench_identify()`; if it returns a number that is the time [s],
-  otherwise the wall time of the call.
+  (bench/numpy_ref.py), one rover at a time, and the speed-up of the batched JAX rollout
+  over it;
+- closed_loop: throughput of the closed-loop workload (bench/workloads.py), timed as the
+  open loop;
+- identify_s: the wall time of the default fit of the example log, compilation included
+  (`identify.bench_identify`).
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import os
 import sys
@@ -38,8 +34,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .errors import UsageError
-from .devices import per_device, shard_if_divisible
+from rover_jax.devices import per_device, shard_if_divisible
+from rover_jax.errors import UsageError
+
+from .workloads import closed_loop_workload
 
 DTYPES = ("float32", "float64")
 FULL = dict(batches=(1, 16, 256, 4096, 8192), steps=500, grad_batch=64, grad_steps=200,
@@ -86,27 +84,27 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def _params_batch(dtype, batch: int, seed: int = 0):
-    from .params import PARAM_NAMES, preset, to_dict
+    from rover_jax.params import PARAM_NAMES, preset, to_dict
 
     base = to_dict(preset("paper"))
     rng = np.random.default_rng(seed)
     cols = {k: np.full(batch, base[k]) for k in PARAM_NAMES}
     for k in ("K_F", "K_R", "C_F", "C_R", "mu", "C_x"):
         cols[k] = cols[k] * (1.0 + 0.1 * rng.uniform(-1.0, 1.0, batch))
-    from .params import Params
+    from rover_jax.params import Params
 
     return Params(**{k: jnp.asarray(v, dtype=dtype) for k, v in cols.items()})
 
 
 def _terrain(dtype):
-    from .terrain import parse_terrain_spec
+    from rover_jax.terrain import parse_terrain_spec
 
     ter = parse_terrain_spec(TERRAIN)
     return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=dtype), ter)
 
 
 def _inputs(dtype, steps: int):
-    from .rollout import uniform_inputs
+    from rover_jax.rollout import uniform_inputs
 
     t = np.arange(steps) * DT
     u = np.stack([5.0 + 3.0 * np.sin(2 * np.pi * 1.3 * t), 15.0 + 9.0 * np.sin(2 * np.pi * 0.7 * t),
@@ -115,7 +113,7 @@ def _inputs(dtype, steps: int):
 
 
 def _forward_fn(terrain):
-    from .rollout import initial_state, rollout
+    from rover_jax.rollout import initial_state, rollout
 
     def one(params, inputs):
         state0 = initial_state(params, V0)
@@ -243,9 +241,10 @@ def measure_memory(dtype_name: str = "float64") -> dict:
 
 
 def measure_numpy(steps: int) -> float:
-    from . import _numpy_ref as ref
-    from .params import preset, to_dict
-    from .terrain import parse_terrain_spec
+    from rover_jax.params import preset, to_dict
+    from rover_jax.terrain import parse_terrain_spec
+
+    from . import numpy_ref as ref
 
     p = to_dict(preset("paper"))
     terrain = ref.NpTerrain(parse_terrain_spec(TERRAIN))
@@ -260,20 +259,9 @@ def measure_numpy(steps: int) -> float:
 
 
 def measure_closed_loop(dtype_name: str, batches, steps: int):
-    try:
-        controller = importlib.import_module("rover_jax.controller")
-    except ModuleNotFoundError as err:
-        if err.name in ("rover_jax.controller",):
-            return None
-        raise
-    bench_fn = getattr(controller, "closed_loop_bench_rollout", None)
-    if bench_fn is None:
-        return None
     rates = {}
     for B in batches:
-        made = bench_fn(batch=B, steps=steps, dtype=dtype_name)
-        # The controller hands back (jitted function, its arguments).
-        fn, fn_args = made if isinstance(made, tuple) else (made, ())
+        fn, fn_args = closed_loop_workload(batch=B, steps=steps, dtype=dtype_name)
         t0 = time.perf_counter()
         _block(fn(*fn_args))
         _log(f"{dtype_name} closed loop batch {B:5d}: compile+first run "
@@ -285,13 +273,11 @@ def measure_closed_loop(dtype_name: str, batches, steps: int):
 
 
 def measure_closed_loop_grad(dtype_name: str, batch: int, steps: int):
-    """Wall time of the reverse-mode gradient (d loss / d gains, `closed_loop_bench_rollout(
+    """Wall time of the reverse-mode gradient (d loss / d gains, `closed_loop_workload(
     grad=True)`) of the batch-mean closed-loop tracking loss over the forward loss, each
     the fastest of alternating timings (`_alternate`)."""
-    controller = importlib.import_module("rover_jax.controller")
-    fwd, args = controller.closed_loop_bench_rollout(batch=batch, steps=steps, dtype=dtype_name)
-    grad, _ = controller.closed_loop_bench_rollout(batch=batch, steps=steps, dtype=dtype_name,
-                                                   grad=True)
+    fwd, args = closed_loop_workload(batch=batch, steps=steps, dtype=dtype_name)
+    grad, _ = closed_loop_workload(batch=batch, steps=steps, dtype=dtype_name, grad=True)
     t0 = time.perf_counter()
     _block(fwd(*args))
     _block(grad(*args))
@@ -303,19 +289,9 @@ def measure_closed_loop_grad(dtype_name: str, batch: int, steps: int):
 
 
 def measure_identify():
-    try:
-        identify = importlib.import_module("identify")
-    except ModuleNotFoundError as err:
-        if err.name == "identify":
-            return None
-        raise
-    fn = getattr(identify, "bench_identify", None)
-    if fn is None:
-        return None
-    t0 = time.perf_counter()
-    result = fn()
-    wall = time.perf_counter() - t0
-    value = float(result) if isinstance(result, (int, float)) else wall
+    from identify import bench_identify
+
+    value = bench_identify()
     _log(f"identification of the example log: {value:.2f} s")
     return value
 
