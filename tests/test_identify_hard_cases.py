@@ -1,0 +1,47 @@
+"""Two of the benchmark's hard cases (benchmarks/identify_hard_cases.py), drawn from seeds the
+benchmark's held-out runs do not use: a spin-out without tyre forces and a log without a
+position, each fitted from the preset by `rover-jax identify` and judged by the benchmark's
+own rule (every identifiable estimate within tolerance with the truth in its 95% interval,
+no tight interval on a parameter called not identifiable, no `converged` far above the
+noise)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from rover_jax.cli import main
+
+BENCHMARKS = Path(__file__).resolve().parent.parent / "benchmarks"
+
+
+@pytest.fixture(scope="module")
+def hard_cases():
+    if not (BENCHMARKS / "identify_hard_cases.py").exists():
+        pytest.skip("the benchmarks folder is not beside the tests")
+    sys.path.insert(0, str(BENCHMARKS))
+    try:
+        import identify_hard_cases
+    finally:
+        sys.path.remove(str(BENCHMARKS))
+    return identify_hard_cases
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [7102, 7119])
+def test_a_hard_case_is_recovered(hard_cases, seed, tmp_path):
+    case = hard_cases.draw_case(seed)
+    path, terrain = hard_cases.make_log(case, str(tmp_path))
+    out = tmp_path / "fit.json"
+    assert main(["identify", path, "--terrain", terrain, "--json", str(out), "--no-plots",
+                 "--quiet"]) == 0
+    fit = json.loads(out.read_text())
+    ok, failures = hard_cases.judge_case(case, fit)
+    print(f"\n{case['channels']}, scale {case['scale']:.2f}, noise {case['noise']:.3f}:",
+          {k: f"{v['value'] / case['truth'][k] - 1:+.2%}" for k, v in fit["parameters"].items()},
+          failures)
+    assert ok, failures
+    assert fit["adequate"] and fit["converged"], fit["warnings"]
