@@ -112,6 +112,9 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, default=40, help="number of cases")
     ap.add_argument("--first-seed", type=int, default=7000)
     ap.add_argument("--out", default="hard_cases.jsonl", help="JSON lines, one per case")
+    ap.add_argument("--seeds", default=None, metavar="S,S,...",
+                    help="these seeds instead of --n from --first-seed (a comparison of two "
+                         "methods on cases already drawn)")
     ap.add_argument("--summary", action="store_true", help="only summarise --out")
     args = ap.parse_args(argv)
     if args.summary:
@@ -123,7 +126,9 @@ def main(argv=None) -> int:
     if os.path.exists(args.out):
         with open(args.out) as fh:
             done = {json.loads(line)["seed"] for line in fh if line.strip()}
-    for seed in range(args.first_seed, args.first_seed + args.n):
+    seeds = (range(args.first_seed, args.first_seed + args.n) if args.seeds is None
+             else [int(v) for v in args.seeds.split(",") if v.strip()])
+    for seed in seeds:
         if seed in done:
             continue
         case = draw_case(seed)
