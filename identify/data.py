@@ -44,9 +44,6 @@ class Segments:
     terrains: list
     n_samples: int  # real (unpadded) measurement samples counted, all channels
     rover: RoverID = rovers_mod.PLANAR
-    # (S, N) start-state components every solve holds at their value: the position of the
-    # first segment of a log without a position column (see RoverID.terrain_position).
-    held: np.ndarray | None = None
 
 
 def check_logs(logs: list[Log], rover: RoverID) -> None:
@@ -119,18 +116,6 @@ def build_segments(logs: list[Log], terrains: list, segment_seconds: float, para
     K = max(g.shape[0] for g in rows["guess"])
     candidates = np.stack([np.concatenate([g, np.repeat(g[:1], K - g.shape[0], 0)])
                            for g in rows["guess"]], axis=1)  # (K, S, N)
-    # Without a position column the terrain's frame is the log's: the rover starts at 0 of
-    # it (the guesses integrate from there). Held, that fixes where on the terrain each
-    # chain of linked segments from a log's start lies; free, the fit can slide a whole
-    # chain along a stretch of relief that explains the struts nearly as well.
-    held = np.zeros(candidates.shape[1:], bool)
-    if rover.terrain_position is not None:
-        column, k = rover.terrain_position
-        for li, lg in enumerate(logs):
-            if column not in lg.columns:
-                first = int(np.nonzero(np.array(rows["li"]) == li)[0][0])
-                candidates[:, first, k] = 0.0
-                held[first, k] = True
     return Segments(
         t=np.array(rows["t"]), dt=np.array(rows["dt"]), u=np.array(rows["u"]),
         u_sample=np.array(rows["us"]), y=np.array(rows["y"]), mask=np.array(rows["mask"]),
@@ -138,7 +123,7 @@ def build_segments(logs: list[Log], terrains: list, segment_seconds: float, para
         log_index=np.array(rows["li"]), next_segment=np.array(rows["nxt"]),
         state_guess=candidates[0], state_candidates=candidates, channels=channels,
         terrains=terrains,
-        n_samples=n_samples, rover=rover, held=held)
+        n_samples=n_samples, rover=rover)
 
 
 def terrain_for_log(log: Log, default_spec: str = "flat"):

@@ -268,10 +268,7 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     train_rows = np.concatenate([np.nonzero(~validation[seg_of_row])[0],
                                  n_data + np.nonzero(~validation[cont_seg])[0]])
     state_cols = P + np.arange(N * S).reshape(S, N)
-    # Held start-state components (Segments.held) are not unknowns of the fit.
-    movable = np.ones((S, N), bool) if seg.held is None else ~seg.held
-    free_train = np.concatenate([np.arange(P),
-                                 state_cols[~validation[:, None] & movable]])
+    free_train = np.concatenate([np.arange(P), state_cols[~validation].ravel()])
     # The search stays within a factor of the start values (log space): beyond it lies no
     # physical rover, only the far side of a saturated tyre's flat cost.
     lower = np.full(P + N * S, -np.inf)

@@ -14,9 +14,7 @@ The fit (data.py, problem.py, fit.py, cli.py, report.py) is written once against
   keeps per segment the candidate that explains it best);
 - `inputs` (the log columns replayed as the held command, in command order), `outputs` (the
   log columns the model predicts; a fit compares those a log has), `default_fit`, and `log_kind`
-  (what `rover_jax.logs.read_log` and the simulator's metadata "rover" call it);
-- `terrain_position`: the log column and state component of the position along the terrain,
-  where it matters (the planar rover's x; the four-wheel rover runs on flat ground).
+  (what `rover_jax.logs.read_log` and the simulator's metadata "rover" call it).
 
 `PLANAR` (docs/model.md 1-8) and `FOUR_WHEEL` (docs/model.md 9, planar-motion model without load
 transfer) are the two; `get(name)` accepts "planar", "four-wheel" or "four_wheel".
@@ -65,9 +63,6 @@ class RoverID:
     outputs: tuple[str, ...]
     default_fit: tuple[str, ...]
     required_inputs: Callable  # log meta -> the input columns a log must have
-    # (log column, state index) of the position along the terrain, or None: a log without
-    # that column starts at 0 of its terrain's frame, and the fit holds it there.
-    terrain_position: tuple[str, int] | None = None
 
 
 # Segment starts slower than this [m/s] are guessed at rest (see the guesses below).
@@ -214,7 +209,6 @@ PLANAR = RoverID(
     continuity_scale=np.array([1e-3, 1e-4, 1e-4, 1e-4, 1e-3, 1e-3, 1e-3, 1e-3, 1e-2, 1e-2]),
     guess_states=_planar_guess, inputs=PLANAR_INPUTS, outputs=PLANAR_OUTPUTS,
     default_fit=("K_F", "K_R", "C_F", "C_R", "C_x", "mu"), required_inputs=_planar_required,
-    terrain_position=("x", 0),
 )
 
 

@@ -98,14 +98,10 @@ def solve_slots(problem, theta, starts, slots, max_iter: int = 15,
     lam = np.full(M, 1e-3)
     nu = np.full(M, 2.0)
 
-    # Held components (Segments.held) get no Jacobian column: their step is then zero.
-    held = problem.seg.held
-    free = np.ones((M, N)) if held is None else (~held[slots]).astype(float)
-
     def evaluate(st):
         r, Js = problem.slot_residuals(theta, st, slots, jacobian=True)
         p, d = huber_residuals(r, huber_k)
-        return p, Js * d[..., None] * free[:, None, :]
+        return p, Js * d[..., None]
 
     def cost_of(st):
         p, _ = huber_residuals(problem.slot_residuals(theta, st, slots), huber_k)

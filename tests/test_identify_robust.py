@@ -164,30 +164,3 @@ def test_a_segment_far_from_its_samples_starts_again_where_the_model_carries_the
     assert out_rms[v] < 1.05 * at_fit[v]
     np.testing.assert_allclose(out_rms[v], segment_rms(pb, theta, out)[v], rtol=1e-9)
     np.testing.assert_array_equal(out[2], states[2])
-
-
-def test_without_a_position_column_the_log_starts_at_the_origin_of_its_terrain(clean):
-    """The terrain's frame is the log's: every start candidate of a log's first segment has
-    X = 0 there and the fit holds it (Segments.held); nothing else is held, and a log with
-    a position holds nothing."""
-    from rover_jax import params as planar_params
-    from rover_jax.terrain import parse_terrain_spec
-
-    from identify.data import build_segments
-    from identify.rovers import PLANAR
-
-    terrain = parse_terrain_spec(TERRAIN)
-    base = planar_params.preset("paper")
-    wheels = Log(columns={k: clean.columns[k] for k in INPUTS + ("omega_f", "omega_r",
-                                                                   "susp_f", "susp_r")},
-                 meta={"terrain": TERRAIN}, path="wheels-and-struts")
-    seg = build_segments([wheels, _log(clean, 0.01, 5, False)], [terrain, terrain], 0.5, base,
-                         None, PLANAR)
-    first = [int(np.nonzero(seg.log_index == li)[0][0]) for li in (0, 1)]
-    x = PLANAR.state_names.index("x")
-    expected = np.zeros_like(seg.held)
-    expected[first[0], x] = True
-    np.testing.assert_array_equal(seg.held, expected)
-    np.testing.assert_array_equal(seg.state_candidates[:, first[0], x], 0.0)
-    # The second log measures x: its first segment starts where its samples say.
-    assert np.all(np.abs(seg.state_candidates[:, first[1], x] - clean.columns["x"][0]) < 0.05)
