@@ -331,24 +331,18 @@ def run(args) -> int:
     for d in dtypes:
         result["open_loop"][d], compile_by_dtype[d] = measure_open_loop(d, cfg["batches"],
                                                                         cfg["steps"])
-    closed = {}
-    for d in dtypes:
-        # --quick measures the closed loop at its largest batch only (each batch size is
-        # one more compilation, most of the quick run's minute).
-        closed_batches = cfg["batches"][-1:] if args.quick else cfg["batches"]
-        rates = measure_closed_loop(d, closed_batches, cfg["steps"])
-        if rates is not None:
-            closed[d] = rates
-    if closed:
-        result["closed_loop"] = closed
+    # --quick measures the closed loop at its largest batch only (each batch size is one
+    # more compilation, most of the quick run's minute).
+    closed_batches = cfg["batches"][-1:] if args.quick else cfg["batches"]
+    result["closed_loop"] = {d: measure_closed_loop(d, closed_batches, cfg["steps"])
+                             for d in dtypes}
     result["numpy_steps_per_s"] = measure_numpy(cfg["numpy_steps"])
     if cfg["grad_batch"]:
         for d in dtypes:
             grad_by_dtype[d] = measure_grad(d, cfg["grad_batch"], cfg["grad_steps"])
         result["grad_over_forward"] = grad_by_dtype.get("float64", next(iter(grad_by_dtype.values())))
-        if closed:
-            result["closed_loop_grad_over_forward"] = {
-                d: measure_closed_loop_grad(d, cfg["grad_batch"], cfg["grad_steps"]) for d in closed}
+        result["closed_loop_grad_over_forward"] = {
+            d: measure_closed_loop_grad(d, cfg["grad_batch"], cfg["grad_steps"]) for d in dtypes}
     result["compile_s"] = compile_by_dtype.get("float64", next(iter(compile_by_dtype.values())))
     memory = measure_memory() if cfg["memory"] else None
     identify_s = measure_identify() if (not args.quick or args.identify) else None

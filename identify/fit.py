@@ -363,7 +363,9 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
             state_evaluations += out.iterations
             better = bad[out.rms[bad] < rms_seg[bad]]
             states[better] = out.states[better]
-            rms_now = segment_rms(problem, theta, states)
+            # A segment's RMS depends on its own start state alone.
+            rms_now = rms_seg.copy()
+            rms_now[better] = out.rms[better]
             states, rms_now, n_eval, chained = chain_from_previous(
                 problem, theta, states, rms_now, bad, _RESTART_RMS, _RESTART_ITERATIONS,
                 _HUBER_K)

@@ -20,8 +20,8 @@ BENCHMARKS = Path(__file__).resolve().parent.parent / "benchmarks"
 
 @pytest.fixture(scope="module")
 def hard_cases():
-    if not (BENCHMARKS / "identify_hard_cases.py").exists():
-        pytest.skip("the benchmarks folder is not beside the tests")
+    # The repository keeps benchmarks/ beside tests/; CI runs the tests from a clone.
+    assert (BENCHMARKS / "identify_hard_cases.py").is_file(), BENCHMARKS
     sys.path.insert(0, str(BENCHMARKS))
     try:
         import identify_hard_cases
