@@ -5,7 +5,8 @@ its own estimated state (the rover's `state_size` numbers, identify/rovers.py: f
 rover q_b, q_b', wheel spin rates), replays the log's inputs with zero-order hold over each
 sample interval (`substeps` integrator steps per interval, so samples are compared at their
 own times, uniform or not) and is compared with the measurements at every sample it
-reaches. All segments of all logs share one length (the last segment of a log is padded with
+reaches that has samples (a channel may miss samples: sensors at their own rates, dropouts;
+those cells are masked). All segments of all logs share one length (the last segment of a log is padded with
 masked samples), so one `vmap` runs them all at once.
 """
 
@@ -81,8 +82,11 @@ def build_segments(logs: list[Log], terrains: list, segment_seconds: float, para
         guess = np.asarray(rover.guess_states(lg, starts, params, terrains[li]))
         u_all = np.stack([lg.columns[c] if c in lg.columns else np.full(n, np.nan)
                           for c in rover.inputs], axis=1)
-        y_all = np.stack([lg.columns[c] if c in lg.columns else np.zeros(n) for c in channels], 1)
-        m_all = np.stack([np.full(n, c in lg.columns) for c in channels], 1)
+        # A sample not taken (NaN, docs/interfaces.md) is masked like a column the log lacks.
+        y_all = np.stack([lg.columns[c] if c in lg.columns else np.full(n, np.nan)
+                          for c in channels], 1)
+        m_all = np.isfinite(y_all)
+        y_all = np.where(m_all, y_all, 0.0)
         base = len(rows["t"])
         for j, s in enumerate(starts):
             idx = s + np.arange(L)  # interval indices

@@ -24,7 +24,7 @@ from rover_jax import model
 from rover_jax.rollout import PLANAR
 from rover_jax.terrain import prepare
 
-from .signals import difference_noise, local_quadratic
+from .signals import difference_noise, filled, local_quadratic
 
 # The search grid: X cells [m] and the sample interval [s] the path is resolved at.
 _CELL = 0.01
@@ -51,19 +51,19 @@ _BLOCK = 32
 
 def register(log, params, terrain) -> np.ndarray | None:
     """X at every sample of `log` (n,), or None where the log has a position or forward speed
-    already, or lacks the channels it needs (z, pitch, both deflections and both spin rates,
-    every sample finite)."""
+    already, or lacks the channels it needs (z, pitch, both deflections and both spin rates;
+    samples missing from them are read off their neighbours)."""
     cols, t = log.columns, log.t
     if "x" in cols or "vx" in cols or any(c not in cols for c in _NEEDED):
-        return None
-    if not all(np.all(np.isfinite(cols[c])) for c in _NEEDED + (("arm",) if "arm" in cols else ())):
         return None
     step = max(1, int(round(_INTERVAL / float(np.median(np.diff(t))))))
     at = np.arange(0, len(t), step)
     pose = [local_quadratic(t, cols[c], at, 0.5 * _INTERVAL + 1e-9)[0] for c in ("z", "pitch")]
     arm = (local_quadratic(t, cols["arm"], at, 0.5 * _INTERVAL + 1e-9)[0] if "arm" in cols
            else np.full(at.size, float(params.psi0)))
-    measured = np.stack([cols["susp_f"][at], cols["susp_r"][at]], 1)
+    # The deflections as sampled, and where a sample was not taken at that instant (a strut
+    # logged at a lower rate) read off its neighbours.
+    measured = np.stack([filled(t, cols["susp_f"])[at], filled(t, cols["susp_r"])[at]], 1)
 
     radii = np.array([float(params.R_F), float(params.R_R)])
     rims = [radii[i] * local_quadratic(t, cols[f"omega_{w}"], at, _INTERVAL)[0]

@@ -32,7 +32,7 @@ from rover_jax import four_wheel as fw_mod
 from rover_jax import params as planar_params
 from rover_jax.four_wheel import params as fw_params
 from rover_jax.four_wheel.model import FourWheelState
-from rover_jax.logs import PLANAR_INPUTS, PLANAR_OUTPUTS
+from rover_jax.logs import PLANAR_INPUTS, PLANAR_OUTPUTS, PLANAR_SENSORS
 from rover_jax.model import State
 from rover_jax.params import ParameterError
 # Stages 2-3 of the IMEX step as a loop: the Jacobian compiles and runs faster so.
@@ -40,7 +40,7 @@ from rover_jax.rollout import PLANAR_ROLLED as PLANAR_ROVER
 from rover_jax.rollout import Rover
 
 from .registration import register
-from .signals import local_quadratic
+from .signals import filled, local_quadratic
 
 
 # eq=False: hashed by identity, so a description is a static argument of the jitted
@@ -86,9 +86,9 @@ def _integrated_position(log, pos: str, rate: str) -> np.ndarray | None:
     cols, t = log.columns, log.t
     if pos not in cols or rate not in cols:
         return None
-    v = cols[rate]
+    v = filled(t, cols[rate])
     integral = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(t))])
-    return integral + np.mean(cols[pos] - integral)
+    return integral + np.nanmean(cols[pos] - integral)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -207,7 +207,7 @@ PLANAR = RoverID(
     # Scale of a continuity mismatch between segments, per state [SI]: the size of a
     # discrepancy that counts as one standard deviation of the penalty.
     continuity_scale=np.array([1e-3, 1e-4, 1e-4, 1e-4, 1e-3, 1e-3, 1e-3, 1e-3, 1e-2, 1e-2]),
-    guess_states=_planar_guess, inputs=PLANAR_INPUTS, outputs=PLANAR_OUTPUTS,
+    guess_states=_planar_guess, inputs=PLANAR_INPUTS, outputs=PLANAR_OUTPUTS + PLANAR_SENSORS,
     default_fit=("K_F", "K_R", "C_F", "C_R", "C_x", "mu"), required_inputs=_planar_required,
 )
 
@@ -245,11 +245,11 @@ def _fw_guess(log, starts: np.ndarray, params, terrain) -> np.ndarray:
         if integrated is not None:
             out[:, k] = integrated[starts]
         elif pos in cols:
-            out[:, k] = cols[pos][starts]
+            out[:, k] = filled(t, cols[pos])[starts]
         if rate in cols:
-            out[:, 3 + k] = cols[rate][starts]
+            out[:, 3 + k] = filled(t, cols[rate])[starts]
         elif pos in cols:
-            out[:, 3 + k] = np.gradient(cols[pos], t)[starts]
+            out[:, 3 + k] = np.gradient(filled(t, cols[pos]), t)[starts]
     if any(c in cols for c in ("x", "y", "vx", "vy")):
         rest = np.hypot(out[:, 3], out[:, 4]) < _REST_SPEED
         out[rest, 3:6] = 0.0
@@ -260,7 +260,7 @@ def _fw_guess(log, starts: np.ndarray, params, terrain) -> np.ndarray:
     else:
         for i, w in enumerate(_WHEELS):
             if f"omega_{w}" in cols:
-                out[:, 6 + i] = cols[f"omega_{w}"][starts]
+                out[:, 6 + i] = filled(t, cols[f"omega_{w}"])[starts]
         return out[None]
     measured = out.copy()
     for i, w in enumerate(_WHEELS):

@@ -41,6 +41,16 @@ def local_quadratic(t: np.ndarray, y: np.ndarray, at: np.ndarray, half_width: fl
     return value, slope
 
 
+def filled(t: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """y with its missing samples (NaN) linearly interpolated in time from the samples taken
+    (held at the ends): for guesses that need a value at every sample."""
+    y = np.asarray(y, float)
+    ok = np.isfinite(y)
+    if ok.all() or not ok.any():
+        return y
+    return np.interp(np.asarray(t, float), np.asarray(t, float)[ok], y[ok])
+
+
 def difference_noise(t: np.ndarray, y: np.ndarray) -> float:
     """Noise std of a channel from its samples alone: the median absolute second difference
     of neighbouring samples over sqrt(6) (white noise of std s gives second differences of

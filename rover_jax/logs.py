@@ -30,9 +30,11 @@ __all__ = [
     "si_unit",
     "PLANAR_INPUTS",
     "PLANAR_OUTPUTS",
+    "PLANAR_SENSORS",
     "FOUR_WHEEL_INPUTS",
     "FOUR_WHEEL_OUTPUTS",
     "ANGLE_COLUMNS",
+    "INPUT_COLUMNS",
     "SI_UNITS",
     "LOG_FORMATS",
 ]
@@ -45,6 +47,10 @@ PLANAR_OUTPUTS = (
     "x", "z", "pitch", "arm", "vx", "vz", "pitch_rate", "arm_rate",
     "omega_f", "omega_r", "susp_f", "susp_r", "fx_f", "fx_r", "fz_f", "fz_r",
 )
+# Sensor channels the planar model predicts beside its states (docs/interfaces.md, Sensor
+# channels): the chassis accelerometer. `simulate` writes them only when asked
+# (`--sensors`), so a log of the default channels is fitted as before.
+PLANAR_SENSORS = ("acc_x", "acc_z")
 
 
 def _per_wheel(prefix: str) -> tuple[str, ...]:
@@ -65,8 +71,11 @@ ANGLE_COLUMNS = frozenset(
      "omega_f", "omega_r") + _per_wheel("omega") + _per_wheel("steer")
 )
 
+# Columns that must be complete (no missing sample): what a fit replays as the held command.
+INPUT_COLUMNS = frozenset(PLANAR_INPUTS + FOUR_WHEEL_INPUTS + ("current_f", "current_r"))
+
 _ROVERS = {
-    "planar": (PLANAR_INPUTS, PLANAR_OUTPUTS),
+    "planar": (PLANAR_INPUTS, PLANAR_OUTPUTS + PLANAR_SENSORS),
     "four_wheel": (FOUR_WHEEL_INPUTS, FOUR_WHEEL_OUTPUTS),
 }
 # What an input schedule (`rover-jax simulate --inputs`) must have: the wheel torques. The
@@ -92,13 +101,18 @@ def si_unit(column: str) -> str | None:
         return "m"
     if column in ("vx", "vy", "vz"):
         return "m/s"
+    if column in ("acc_x", "acc_y", "acc_z"):
+        return "m/s^2"
+    if column.startswith("current_"):
+        return "A"
     return None
 
 
-SI_UNITS = ("m", "m/s", "N", "N m", "s", "rad", "rad/s", "1")
+SI_UNITS = ("m", "m/s", "m/s^2", "N", "N m", "s", "rad", "rad/s", "A", "1")
 # Spellings that mean the same SI unit.
 _ALIASES = {"nm": "N m", "n m": "N m", "n*m": "N m", "n.m": "N m", "n·m": "N m", "newton": "N",
-            "n": "N", "rad s^-1": "rad/s", "m s^-1": "m/s", "": "1", "-": "1"}
+            "n": "N", "rad s^-1": "rad/s", "m s^-1": "m/s",
+            "m s^-2": "m/s^2", "m/s2": "m/s^2", "m/s**2": "m/s^2", "a": "A", "ampere": "A", "": "1", "-": "1"}
 _NOT_SI = ("deg", "degree", "degrees", "deg/s", "degree/s", "degrees/s", "dps", "rpm", "mm",
            "cm", "km", "mm/s", "cm/s", "km/h", "kph", "mph", "kn", "knm", "kn m", "ms", "min",
            "h", "ft", "in", "lbf", "g")
@@ -209,7 +223,8 @@ def _read_csv(path: str) -> dict[str, np.ndarray]:
         parts = ln.split(",")
         if len(parts) != len(header):
             raise LogError(path, f"{len(parts)} values, header has {len(header)}", row=r)
-        cells.append(parts)
+        # An empty cell is a sample not taken (docs/interfaces.md, Missing samples).
+        cells.append([v if v.strip() else "nan" for v in parts])
     try:
         data = np.array(cells, dtype=np.float64)
     except ValueError:
@@ -265,7 +280,7 @@ def _read_parquet(path: str) -> tuple[dict[str, np.ndarray], dict]:
     for name in table.column_names:
         col = table.column(name)
         try:
-            # Nulls become NaN, which the finiteness check then reports by row.
+            # Nulls become NaN: a measured sample not taken, a gap in time or an input.
             named[name] = col.to_numpy(zero_copy_only=False).astype(np.float64)
         except (TypeError, ValueError):
             raise LogError(path, f"has non-numeric type {col.type}", column=name) from None
@@ -328,16 +343,23 @@ def _validate(path: str, columns: dict[str, np.ndarray], meta: dict, rover: str,
         raise LogError(path, "no data rows")
     if "t" not in columns:
         raise LogError(path, "required time column is missing", column="t")
-    # Report the earliest non-finite row, naming its first bad column.
+    # Time and inputs must be complete; a measured column may miss samples (NaN: not taken)
+    # but not hold an infinity, and must have at least one. The earliest bad row is named,
+    # with its first bad column.
     first = None
     for c, a in columns.items():
-        bad = np.flatnonzero(~np.isfinite(a))
+        complete = c == "t" or c in INPUT_COLUMNS
+        bad = np.flatnonzero(~np.isfinite(a) if complete else np.isinf(a))
         if bad.size and (first is None or bad[0] < first[1]):
             first = (c, bad[0])
     if first is not None:
         c, r = first
         v = columns[c][r]
-        raise LogError(path, "NaN" if np.isnan(v) else f"{float(v)} (not finite)", column=c, row=int(r) + 1)
+        what = "NaN (time and inputs may not miss samples)" if np.isnan(v) else f"{float(v)} (not finite)"
+        raise LogError(path, what, column=c, row=int(r) + 1)
+    for c, a in columns.items():
+        if not np.any(np.isfinite(a)):
+            raise LogError(path, "has no sample (every cell empty or NaN)", column=c)
     t = columns["t"]
     dec = np.flatnonzero(np.diff(t) <= 0)
     if dec.size:
@@ -407,8 +429,13 @@ def _json_default(o):
 
 
 def _write_csv_body(fh, data: np.ndarray) -> None:
-    """Rows of `data` (T, C) at full float64 precision (%.17g round-trips exactly)."""
-    np.savetxt(fh, data, fmt="%.17g", delimiter=",")
+    """Rows of `data` (T, C) at full float64 precision (%.17g round-trips exactly); a NaN (a
+    sample not taken) is an empty cell."""
+    if not np.isnan(data).any():
+        np.savetxt(fh, data, fmt="%.17g", delimiter=",")
+        return
+    for row in data:
+        fh.write(",".join("" if v != v else "%.17g" % v for v in row.tolist()) + "\n")
 
 
 def _atomic_write(final: str, write, mode: str) -> str:
@@ -428,8 +455,8 @@ def _atomic_write(final: str, write, mode: str) -> str:
 
 
 def write_log(path, columns: dict, meta: dict | None = None) -> None:
-    """Write `columns` (name -> 1-D array, equal lengths, finite, `t` required and written
-    first) to `path` as CSV, NPZ or Parquet by extension, with `meta` as `FILE.meta.json`
+    """Write `columns` (name -> 1-D array, equal lengths, `t` required and written first;
+    time and inputs finite, measured columns finite or NaN where not sampled) to `path` as CSV, NPZ or Parquet by extension, with `meta` as `FILE.meta.json`
     (`sidecar_path`; for Parquet also key-value metadata `rover_jax`). meta None removes a
     stale sidecar. Atomic; raises LogError on bad columns, leaving nothing behind. Files get
     the mode open() would give them (files.ordinary_mode)."""
@@ -456,7 +483,9 @@ def write_log(path, columns: dict, meta: dict | None = None) -> None:
     for c, a in arrays.items():
         if a.shape[0] != n_rows:
             raise LogError(path, f"has {a.shape[0]} rows, column 't' has {n_rows}", column=c)
-        bad = np.flatnonzero(~np.isfinite(a))
+        # NaN is a sample not taken, which a measured column may have; time and inputs not.
+        complete = c == "t" or c in INPUT_COLUMNS
+        bad = np.flatnonzero(~np.isfinite(a) if complete else np.isinf(a))
         if bad.size:
             raise LogError(path, f"{float(a[bad[0]])} is not finite; refusing to write", column=c,
                            row=int(bad[0]) + 1)
@@ -485,7 +514,8 @@ def write_log(path, columns: dict, meta: dict | None = None) -> None:
         mode = "wb"
     else:
         pa, pq = _import_pyarrow(path)
-        table = pa.table({c: arrays[c] for c in names})
+        # NaN is written as a null, the Parquet form of a sample not taken.
+        table = pa.table({c: pa.array(arrays[c], from_pandas=True) for c in names})
         if meta_text is not None:
             table = table.replace_schema_metadata({b"rover_jax": meta_text.encode("utf-8")})
 

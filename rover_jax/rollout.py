@@ -32,7 +32,7 @@ from . import model
 from ._newton import SOLVED
 from .actuators import OpenLoop
 from .integrators import FIRST_SAME_AS_LAST, ROLLED_STAGES, SCHEMES
-from .logs import PLANAR_INPUTS, PLANAR_OUTPUTS
+from .logs import PLANAR_INPUTS, PLANAR_OUTPUTS, PLANAR_SENSORS
 from .model import State, StaticRef
 from .params import Params
 from .statics import static_equilibrium
@@ -110,6 +110,9 @@ def measurements(params: Params, ref: StaticRef, terrain: Terrain, law, command,
     F = model.tyre_traction(params, kin, state.qd[4:], classic)
     q, qd = state.q, state.qd
     torques = law.wheel_torques(command, F)
+    tau_arm = law.arm_torque(command)
+    acc_x, acc_z = _accelerometer(params, ref, kin, q, F, torques, tau_arm,
+                                  None if start is None else start.Mf)
     return {
         "x": q[0], "z": q[1], "pitch": q[2], "arm": q[3],
         "vx": qd[0], "vz": qd[1], "pitch_rate": qd[2], "arm_rate": qd[3],
@@ -117,11 +120,31 @@ def measurements(params: Params, ref: StaticRef, terrain: Terrain, law, command,
         "susp_f": kin.compression[0], "susp_r": kin.compression[1],
         "fx_f": F[0], "fx_r": F[1], "fz_f": kin.normal_load[0], "fz_r": kin.normal_load[1],
         "torque_f": torques[0], "torque_r": torques[1],
-        "torque_arm": law.arm_torque(command),
+        "torque_arm": tau_arm,
+        "acc_x": acc_x, "acc_z": acc_z,
     }
 
 
 measurements.uses_start = True
+
+
+def _accelerometer(params: Params, ref: StaticRef, kin, q, traction, torques, tau_arm, Mf=None):
+    """(acc_x, acc_z): the specific force at the chassis CoM (its acceleration minus gravity)
+    along the chassis and normal to it (docs/interfaces.md, Sensor channels). The CoM's
+    acceleration is the model's own X'', Z'' at this state under this command (the
+    equations of motion, not a difference of samples), so the reading at rest on level ground
+    is g cos(theta0) along z and g sin(theta0) along x. Mf: the factored mass matrix when the
+    step has it (`integrators.StepStart`)."""
+    if Mf is None:
+        qbdd = model.body_acceleration(params, kin, traction, torques, tau_arm)
+    else:
+        rhs = (model.generalized_forces(params, kin, traction, torques, tau_arm)
+               - model.bias_forces(params, kin))
+        qbdd = model.spd_solve4(Mf, rhs)
+    ax, az = qbdd[0], qbdd[1] + params.g
+    a = ref.theta0 + q[2]
+    c, s = jnp.cos(a), jnp.sin(a)
+    return ax * c + az * s, -ax * s + az * c
 
 
 def rollout(params: Params, terrain: Terrain, state0: State, inputs: Inputs, *,
@@ -262,7 +285,7 @@ def _first_same_as_last(rover: Rover, scheme: str, step, params, ref, terrain, s
 
 PLANAR = Rover(name="planar", step=SCHEMES.__getitem__, reference=static_equilibrium,
                measurements=measurements, initial_state=initial_state, default_law=OpenLoop,
-               inputs=PLANAR_INPUTS, outputs=PLANAR_OUTPUTS,
+               inputs=PLANAR_INPUTS, outputs=PLANAR_OUTPUTS + PLANAR_SENSORS,
                first_same_as_last=FIRST_SAME_AS_LAST.get)
 # The planar rover with the IMEX step's stages 2-3 lowered as a loop: the same numbers to
 # rounding (XLA fuses the loop otherwise; 1e-13 relative over 300 steps in float64), faster to

@@ -159,9 +159,12 @@ def _bad_logs(tmp_path, good: Log):
     cases = {}
     cases["missing_column.csv"] = ({k: v for k, v in base.items() if k != "torque_r"}, {})
     nan = dict(base)
-    nan["pitch"] = nan["pitch"].copy()
-    nan["pitch"][17] = np.nan
+    nan["torque_f"] = nan["torque_f"].copy()
+    nan["torque_f"][17] = np.nan  # a gap in an input (a measured column may miss samples)
     cases["nan.csv"] = (nan, {})
+    unsampled = dict(base)
+    unsampled["pitch"] = np.full(50, np.nan)
+    cases["unsampled.csv"] = (unsampled, {})
     back = dict(base)
     back["t"] = back["t"].copy()
     back["t"][20] = back["t"][19]
@@ -174,7 +177,7 @@ def _bad_logs(tmp_path, good: Log):
         p = tmp_path / name
         header = ",".join(columns)
         rows = np.stack([columns[k] for k in columns], 1)
-        with open(p, "w") as fh:  # written by hand: write_log refuses NaN, as it should
+        with open(p, "w") as fh:  # written by hand: write_log refuses these, as it should
             fh.write(header + "\n")
             for r in rows:
                 fh.write(",".join("nan" if not np.isfinite(x) else repr(float(x)) for x in r) + "\n")

@@ -42,6 +42,35 @@ def test_round_trip(tmp_path, ext):
     assert [f for f in os.listdir(tmp_path) if f.endswith(".tmp")] == []
 
 
+@pytest.mark.parametrize("ext", [".csv", ".npz", ".parquet"])
+def test_missing_samples_round_trip(tmp_path, ext):
+    """A measured column sampled at a tenth of the rate (the rest NaN) is written (an empty
+    cell in CSV, a null in Parquet) and read back with the same cells missing."""
+    if ext == ".parquet":
+        pytest.importorskip("pyarrow")
+    cols = _columns()
+    cols["x"] = np.where(np.arange(50) % 10 == 0, cols["x"], np.nan)
+    path = tmp_path / f"rates{ext}"
+    L.write_log(path, cols)
+    log = L.read_log(path)
+    np.testing.assert_array_equal(np.isnan(log.columns["x"]), np.isnan(cols["x"]))
+    np.testing.assert_allclose(log.columns["x"][::10], cols["x"][::10], rtol=1e-15, atol=0)
+    if ext == ".csv":
+        assert ",," in path.read_text() or ",\n" in path.read_text()
+    if ext == ".parquet":
+        import pyarrow.parquet as pq
+        assert pq.read_table(path).column("x").null_count == 45
+
+
+def test_missing_input_sample_is_refused_on_write(tmp_path):
+    cols = _columns()
+    cols["torque_r"] = cols["torque_r"].copy()
+    cols["torque_r"][3] = np.nan
+    with pytest.raises(L.LogError, match="column 'torque_r' row 4: nan is not finite"):
+        L.write_log(tmp_path / "bad.csv", cols)
+    assert not (tmp_path / "bad.csv").exists()
+
+
 def test_csv_is_exact_with_17_digits(tmp_path):
     cols = _columns(seed=4)
     L.write_log(tmp_path / "a.csv", cols)
@@ -97,7 +126,11 @@ HEAD = "t,torque_f,torque_r,torque_arm,pitch\n"
     (HEAD + "0,1,2,3,0.1\n0.1,1,2,3\n", None, "row 2: 4 values, header has 5"),
     ("torque_f,torque_r,torque_arm,pitch\n1,2,3,0.1\n", None, "column 't'"),
     (HEAD + "".join(f"{i * 0.1},1,2,3,0.1\n" for i in range(16))
-     + "1.6,1,2,3,nan\n", None, "column 'pitch' row 17: NaN"),
+     + "1.6,1,2,nan,0.1\n", None, "column 'torque_arm' row 17: NaN"),
+    (HEAD + "0,1,2,3,0.1\n0.1,1,,3,0.1\n", None, "column 'torque_r' row 2: NaN"),
+    (HEAD + "0,1,2,3,0.1\n,1,2,3,0.1\n", None, "column 't' row 2: NaN"),
+    (HEAD + "0,1,2,3,\n0.1,1,2,3,\n", None, "column 'pitch': has no sample"),
+    (HEAD + "0,1,2,3,0.1\n0.1,1,2,3,-inf\n", None, "column 'pitch' row 2: -inf"),
     (HEAD + "0,1,2,3,0.1\n0.1,1,inf,3,0.1\n", None, "column 'torque_r' row 2: inf"),
     (HEAD + "0,1,2,3,0.1\n0.1,1,2,3,0.1\n0.1,1,2,3,0.1\n", None, "column 't' row 3"),
     (HEAD + "0,1,2,3,0.1\n0.2,1,2,3,0.1\n0.1,1,2,3,0.1\n", None, "strictly increasing"),
@@ -145,9 +178,10 @@ def test_missing_file_and_bad_extension(tmp_path):
 def test_bad_npz_and_parquet(tmp_path):
     cols = _columns()
     cols["x"] = cols["x"].copy()
-    cols["x"][4] = np.nan
+    cols["torque_f"] = cols["torque_f"].copy()
+    cols["torque_f"][4] = np.nan
     np.savez(tmp_path / "n.npz", **cols)
-    with pytest.raises(L.LogError, match=r"n\.npz: column 'x' row 5: NaN"):
+    with pytest.raises(L.LogError, match=r"n\.npz: column 'torque_f' row 5: NaN"):
         L.read_log(tmp_path / "n.npz")
     np.savez(tmp_path / "m.npz", t=np.arange(3.0), x=np.ones((3, 2)))
     with pytest.raises(L.LogError, match="column 'x': has shape"):
@@ -158,10 +192,10 @@ def test_bad_npz_and_parquet(tmp_path):
 
     pa = pytest.importorskip("pyarrow")
     import pyarrow.parquet as pq
-    t = pa.table({"t": [0.0, 1.0, 0.5], "torque_f": [1.0] * 3, "torque_r": [1.0] * 3,
+    t = pa.table({"t": [0.0, 1.0, 0.5], "torque_f": [1.0] * 3, "torque_r": [1.0, None, 1.0],
                   "torque_arm": [1.0] * 3, "z": [0.0, None, 1.0]})
     pq.write_table(t, tmp_path / "p.parquet")
-    with pytest.raises(L.LogError, match=r"p\.parquet: column 'z' row 2: NaN"):
+    with pytest.raises(L.LogError, match=r"p\.parquet: column 'torque_r' row 2: NaN"):
         L.read_log(tmp_path / "p.parquet")
 
 
