@@ -11,9 +11,9 @@ import numpy as np
 
 from rover_jax.extras import figures_wanted
 from rover_jax.logs import find_sidecar, read_log
-from rover_jax.params import ParameterError
 
 from . import rovers as rovers_mod
+from . import sensors
 from .data import terrain_for_log
 from .fit import fit_logs
 
@@ -120,13 +120,10 @@ def run(args) -> int:
         s.strip() for s in args.fit.split(",") if s.strip())
     if not fit:
         raise UsageError("--fit lists no parameter")
-    kind = "" if rover is rovers_mod.PLANAR else f"{rover.name} "
-    for name in fit:
-        if name not in pm.PARAM_NAMES:
-            raise ParameterError(f"unknown {kind}parameter '{name}' in --fit "
-                                 f"(known: {', '.join(pm.PARAM_NAMES)})")
+    sensors.check_names(fit, rover)
     overrides = pm.parse_assignments(args.set)
-    init = pm.parse_assignments(args.init)
+    init_physical, init_sensors = sensors.split_assignments(pm, args.init)
+    init = {**init_physical, **init_sensors}
     clash = sorted(set(overrides) & set(fit))
     if clash:
         raise UsageError(f"--set fixes {', '.join(clash)}, which --fit also fits; use --init for a start value")

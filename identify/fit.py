@@ -34,6 +34,7 @@ from rover_jax.logs import Log
 from rover_jax.params import ParameterError
 
 from . import rovers as rovers_mod
+from . import sensors
 from .data import build_segments, check_logs, terrain_for_log
 from .jacobian import gram, restrict, rmatvec, scale_rows
 from .problem import Problem
@@ -148,17 +149,6 @@ class FitResult:
         return out
 
 
-def _check_names(names, rover: RoverID = rovers_mod.PLANAR):
-    known = rover.params.PARAM_NAMES
-    kind = "" if rover is rovers_mod.PLANAR else f"{rover.name} "
-    for n in names:
-        if n not in known:
-            raise ParameterError(f"unknown {kind}parameter '{n}' in --fit "
-                                 f"(known: {', '.join(known)})")
-    if len(set(names)) != len(names):
-        raise ParameterError("--fit lists a parameter twice")
-
-
 def _noise_from_meta(logs, channels):
     """Per-channel noise std if every log states it for every channel, else None."""
     sig = {}
@@ -205,10 +195,15 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     check_logs(logs, rover)
     pm = rover.params
     fit = tuple(rover.default_fit if fit is None else fit)
-    _check_names(fit, rover)
+    sensors.check_names(fit, rover)
     base = pm.preset(preset, overrides)
+    init = dict(init or {})
+    init_sensors = {k: float(init.pop(k)) for k in list(init) if sensors.is_sensor(k)}
+    if any(k not in fit for k in init_sensors):
+        raise ParameterError("--init gives " + ", ".join(k for k in init_sensors if k not in fit)
+                             + ", which --fit does not fit")
     if init:
-        _check_names(tuple(init), rover)
+        sensors.check_names(tuple(init), rover)
         values = {**pm.to_dict(base), **{k: float(v) for k, v in init.items()}}
         pm.validate(values)
         base = pm.from_dict(values)
@@ -220,6 +215,11 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
             raise ParameterError(f"channels {', '.join(unknown) or '(none)'}: not measured "
                                  f"outputs of the {rover.name} model in these logs")
     seg = build_segments(logs, terrains, segment_seconds, base, channels, rover)
+    unmeasured = [n for n in fit if sensors.is_sensor(n)
+                  and sensors.channel_of(n) not in seg.channels]
+    if unmeasured:
+        raise ParameterError(f"{', '.join(unmeasured)} in --fit: the logs do not measure "
+                             f"{', '.join(sensors.channel_of(n) for n in unmeasured)}")
     log_dt = float(np.median(np.concatenate([np.diff(lg.t) for lg in logs])))
     substeps = max(1, int(round(log_dt / dt)))
     channels = seg.channels
@@ -273,7 +273,10 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     # physical rover, only the far side of a saturated tyre's flat cost.
     lower = np.full(P + N * S, -np.inf)
     upper = np.full(P + N * S, np.inf)
-    lower[:P], upper[:P] = -np.log(_BOUND_FACTOR), np.log(_BOUND_FACTOR)
+    physical = ~problem.linear
+    lower[:P][physical], upper[:P][physical] = -np.log(_BOUND_FACTOR), np.log(_BOUND_FACTOR)
+    delays = np.array([sensors.is_delay(n) for n in fit], bool)
+    lower[:P][delays], upper[:P][delays] = -sensors.MAX_DELAY_SAMPLES, sensors.MAX_DELAY_SAMPLES
 
     def say(text):
         if stage is not None:
@@ -281,7 +284,8 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
 
     # 1. Segment states from the measurements, then fitted with the parameters held at their
     # start values (identify/segment_states.py): a fit started at the optimum stays there.
-    theta0 = np.zeros(P)
+    theta0 = problem.theta_of([init_sensors.get(n, 0.0) if sensors.is_sensor(n)
+                               else problem.ref_values[i] for i, n in enumerate(fit)])
     say("segment states (parameters held)")
     # No multi-start here: at start values far from the truth every segment fits poorly,
     # and which candidate is right is better told once the parameters have moved (step 3).
@@ -417,7 +421,8 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
                                                seg.mask.shape).ravel(),
                                np.ones(len(problem.valid_next) * N)])[train_rows]
     unc = gauss_newton_uncertainty(result.jacobian, result.residual, P, fit,
-                                   problem.values(x[:P]), noise_known, row_inflation=tau_rows)
+                                   problem.values(x[:P]), noise_known, row_inflation=tau_rows,
+                                   linear=problem.linear, scales=problem.ref_values)
     train_seg_rms = segment_rms(problem, x[:P], x[P:].reshape(S, N))
 
     validation_rms = {}
@@ -444,7 +449,7 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
         validation_rms = _rms(pred, seg.y, m, channels)
     rms = _rms(pred, seg.y, seg.mask & ~validation[:, None, None], channels)
     at_bound = [n for i, n in enumerate(fit)
-                if abs(abs(x[i]) - np.log(_BOUND_FACTOR)) < 1e-9]
+                if physical[i] and abs(abs(x[i]) - np.log(_BOUND_FACTOR)) < 1e-9]
     times = np.stack([seg.t[:, 0], seg.t[:, -1] + seg.dt[:, -1]], axis=1)
     verdict = judge(channels=channels, rms=rms,
                     noise_level=(dict(zip(channels, map(float, problem.sigma))) if noise_known
@@ -454,7 +459,7 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
                     validation_rms=validation_rms, optimiser_converged=result.converged,
                     optimiser_message=result.message, at_bound=at_bound)
     return FitResult(names=fit, values=problem.values(x[:P]),
-                     start=problem.ref_values, uncertainty=unc, rms=rms,
+                     start=problem.values(theta0), uncertainty=unc, rms=rms,
                      validation_rms=validation_rms, sigma=dict(zip(channels, map(float, sigma))),
                      noise_known=noise_known, converged=verdict.converged, iterations=iterations,
                      state_evaluations=state_evaluations,

@@ -1,7 +1,8 @@
 """The identification problem in JAX: weighted residuals of all segments and their Jacobian.
 
-Unknowns: theta = log(p / p_ref) for every fitted parameter (positivity by construction;
-the model never sees a negative stiffness) and the N initial states of every segment (N =
+Unknowns: theta = log(p / p_ref) for every fitted physical parameter (positivity by
+construction; the model never sees a negative stiffness), value / scale for a sensor's
+offset or delay (identify/sensors.py) and the N initial states of every segment (N =
 the rover's `state_size`, identify/rovers.py; 10 for both rovers).
 Residuals: (model - measurement) / sigma for every counted sample and channel, and the
 continuity mismatch (next segment's start - this segment's end) / continuity scale.
@@ -26,13 +27,15 @@ from rover_jax import terrain as terrain_mod
 from rover_jax.devices import per_device
 from rover_jax.rollout import Inputs, rollout
 
+from . import sensors
 from .data import Segments
 from .jacobian import SegmentJacobian
 from .rovers import RoverID
 
 
 def _params(base, names, ref_values, theta):
-    return base.replace(**{n: ref_values[i] * jnp.exp(theta[i]) for i, n in enumerate(names)})
+    return base.replace(**{n: ref_values[i] * jnp.exp(theta[i]) for i, n in enumerate(names)
+                           if not sensors.is_sensor(n)})
 
 
 def _keep_state(params, ref, terrain, law, command, state):
@@ -66,7 +69,8 @@ def _segment_outputs(theta, states, ref_values, base, terrains, inputs, u_sample
     # Each device rolls out its own segments (rover_jax.devices.per_device).
     segments = per_device(jax.vmap(one, in_axes=(None, None, 0, 0, 0, 0)),
                           (False, False, True, True, True, True))
-    return segments(params, ref, terrains, inputs, u_sample, states)
+    pred, end = segments(params, ref, terrains, inputs, u_sample, states)
+    return sensors.apply(names, channels, ref_values, theta, pred, inputs.dt), end
 
 
 _STATIC = ("names", "channels", "substeps", "scheme", "rover")
@@ -127,7 +131,13 @@ class Problem:
         self.continuity_scale = np.asarray(self.rover.continuity_scale, dtype=float)
         self.base = base
         self.names = tuple(fit_names)
-        self.ref_values = np.array([float(getattr(base, n)) for n in self.names])
+        # Physical parameters are fitted in log space about their start values, offsets on
+        # the scale of their channel's noise level (identify/sensors.py).
+        self.linear = sensors.linear_mask(self.names)
+        h = float(np.median(segments.dt))
+        self.ref_values = np.array([
+            sensors.scale(n, segments.channels, sigma, h) if sensors.is_sensor(n)
+            else float(getattr(base, n)) for n in self.names])
         self.substeps = int(substeps)
         self.scheme = scheme
         self.sigma = np.asarray(sigma, dtype=float)
@@ -188,10 +198,13 @@ class Problem:
         return _params(self.base, self.names, jnp.asarray(self.ref_values), theta)
 
     def values(self, theta) -> np.ndarray:
-        return self.ref_values * np.exp(np.asarray(theta))
+        theta = np.asarray(theta, dtype=float)
+        return self.ref_values * np.where(self.linear, theta, np.exp(np.where(self.linear, 0.0, theta)))
 
     def theta_of(self, values) -> np.ndarray:
-        return np.log(np.asarray(values, dtype=float) / self.ref_values)
+        v = np.asarray(values, dtype=float) / self.ref_values
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(self.linear, v, np.log(np.where(self.linear, 1.0, v)))
 
     # -- residuals -------------------------------------------------------------------------
     def _weights(self):

@@ -13,6 +13,7 @@ from rover_jax.files import make_ordinary
 from rover_jax.logs import si_unit
 
 from .fit import FitResult
+from .sensors import is_sensor
 
 
 def _fmt(v):
@@ -23,15 +24,18 @@ def _fmt(v):
 
 def table(result: FitResult, truth: dict | None = None) -> str:
     u = result.uncertainty
-    head = f"{'parameter':<10} {'estimate':>12} {'std':>11} {'95% interval':>27} {'start':>11}"
+    w = max([10] + [len(n) for n in result.names])
+    head = f"{'parameter':<{w}} {'estimate':>12} {'std':>11} {'95% interval':>27} {'start':>11}"
     if truth:
         head += f" {'truth':>11} {'error':>8}"
     lines = [head, "-" * len(head)]
     for i, n in enumerate(result.names):
         ci = f"[{_fmt(u.ci95[i, 0])}, {_fmt(u.ci95[i, 1])}]" if np.isfinite(u.std[i]) else "not identifiable"
-        row = (f"{n:<10} {_fmt(result.values[i]):>12} {_fmt(u.std[i]):>11} {ci:>27} "
+        row = (f"{n:<{w}} {_fmt(result.values[i]):>12} {_fmt(u.std[i]):>11} {ci:>27} "
                f"{_fmt(result.start[i]):>11}")
-        if truth and n in truth:
+        if truth and n in truth and is_sensor(n):  # a sensor parameter's error in its units
+            row += f" {_fmt(truth[n]):>11} {result.values[i] - truth[n]:>+8.2g}"
+        elif truth and n in truth:
             err = result.values[i] / truth[n] - 1.0
             row += f" {_fmt(truth[n]):>11} {err:>+8.2%}"
         if not u.identifiable[i]:

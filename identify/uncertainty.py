@@ -53,7 +53,9 @@ def _combination_words(names, v, threshold=0.25):
 
 def gauss_newton_uncertainty(J: np.ndarray, residual: np.ndarray, n_params: int,
                              names, values, noise_known: bool,
-                             row_inflation: np.ndarray | None = None) -> Uncertainty:
+                             row_inflation: np.ndarray | None = None,
+                             linear: np.ndarray | None = None,
+                             scales: np.ndarray | None = None) -> Uncertainty:
     """J: weighted Jacobian at the optimum (dense or in blocks), columns = P log-parameters
     then the states.
 
@@ -62,7 +64,12 @@ def gauss_newton_uncertainty(J: np.ndarray, residual: np.ndarray, n_params: int,
     white noise). The covariance is then the sandwich A^+ B A^+ with A = J^T J and
     B = J^T diag(row_inflation) J: the long-run variance of the score J^T r under noise whose
     correlation time is short against the time over which J changes (a per-channel
-    Newey-West estimate). Identifiability is judged on A, the information the data carry."""
+    Newey-West estimate). Identifiability is judged on A, the information the data carry.
+
+    linear: (P,) True for parameters fitted on a linear scale, value = scales * theta (sensor
+    offsets, identify/sensors.py): their std is scales * sigma_theta, their interval
+    value +- 1.96 std, and they count as determined when sigma_theta < 1 (the std below
+    the scale, their channel's noise level)."""
     names = tuple(names)
     P = n_params
     n, m = J.shape
@@ -106,17 +113,24 @@ def gauss_newton_uncertainty(J: np.ndarray, residual: np.ndarray, n_params: int,
     var[unresolved_weight > 1e-6] = np.inf
     rel = np.sqrt(var)
     values = np.asarray(values, dtype=float)
-    std = values * rel
+    linear = np.zeros(P, bool) if linear is None else np.asarray(linear, bool)
+    scales = np.ones(P) if scales is None else np.asarray(scales, float)
     with np.errstate(over="ignore", invalid="ignore"):
-        ci = np.stack([values * np.exp(-1.96 * rel), values * np.exp(1.96 * rel)], axis=1)
+        std = np.where(linear, scales * rel, values * rel)
+        ci = np.where(linear[:, None],
+                      np.stack([values - 1.96 * std, values + 1.96 * std], axis=1),
+                      np.stack([values * np.exp(-1.96 * rel), values * np.exp(1.96 * rel)], axis=1))
         d = np.sqrt(np.where(np.isfinite(var), var, np.nan))
         corr = cov / np.outer(d, d)
-    identifiable = np.isfinite(rel) & (rel < IDENTIFIABLE_REL_STD)
+    identifiable = np.isfinite(rel) & (rel < np.where(linear, 1.0, IDENTIFIABLE_REL_STD))
     statements = []
     for i, n_ in enumerate(names):
         if not np.isfinite(rel[i]):
             statements.append(f"{n_}: not identifiable - the data carry no information on it "
                               "(its columns of the Jacobian vanish); it stays at its start value")
+        elif not identifiable[i] and linear[i]:
+            statements.append(f"{n_}: not identifiable - std {std[i]:.3g}, more than its "
+                              f"channel's noise level {scales[i]:.3g}")
         elif not identifiable[i]:
             statements.append(f"{n_}: not identifiable - relative std {rel[i]:.0%} "
                               "(the data barely constrain it)")

@@ -25,11 +25,13 @@ import numpy as np
 
 from .errors import UsageError
 from .extras import require
-from .logs import LOG_FORMATS, PLANAR_INPUTS, PLANAR_OUTPUTS, read_log, write_log
+from .logs import (LOG_FORMATS, PLANAR_INPUTS, PLANAR_OUTPUTS, PLANAR_SENSORS, read_log,
+                   write_log)
 from .params import PARAM_NAMES, PRESETS, parse_assignments, preset, to_dict
 from .rollout import initial_state
 from .recording import (log_columns, log_metadata, plot_run, replay_schedule, run_with_progress,
                         uniform_schedule, write_json)
+from .sensors import load_sensors, sensor_columns
 from .terrain import TERRAIN_KINDS, parse_terrain_spec
 
 # Arm PD servo about the reference angle (docs/model.md has no arm controller for open-loop runs):
@@ -111,6 +113,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="four-wheel only, with --torque: constant front and rear steering [rad]")
     p.add_argument("--noise", type=float, default=0.0, metavar="LEVEL",
                    help="relative sensor noise (see below; default 0)")
+    p.add_argument("--sensors", default=None, metavar="field|FILE.json",
+                   help="planar only: write what field sensors record instead of the model's "
+                        "states, each channel at its own rate (the others' cells empty) with "
+                        "its own noise, offset and latency; 'field' is encoders, gyro with a "
+                        "bias, accelerometer, struts at 50 Hz, arm encoder and x at 10 Hz "
+                        "(rover_jax/sensors.py), FILE.json a set of your own "
+                        "{CHANNEL: {rate, noise, offset, delay}}. Not with --noise")
     p.add_argument("--seed", type=int, default=0, help="seed of the noise and the --excite steps")
     p.add_argument("--scheme", choices=("imex", "rk4"), default="imex",
                    help="integrator (default: imex; rk4 needs dt near 1e-5 for stiff tyres)")
@@ -217,10 +226,17 @@ def run(args) -> int:
     if getattr(args, "rover", "planar") == "four-wheel":
         from .four_wheel.simulate import run_four_wheel
 
+        if getattr(args, "sensors", None) is not None:
+            raise UsageError("--sensors is for the planar rover")
         return run_four_wheel(args)
     if getattr(args, "steer", None) is not None:
         raise UsageError("--steer needs --rover four-wheel")
 
+    sensor_set = None
+    if getattr(args, "sensors", None) is not None:
+        if args.noise:
+            raise UsageError("--sensors sets each channel's noise; leave out --noise")
+        sensor_set = load_sensors(args.sensors, PLANAR_OUTPUTS + PLANAR_SENSORS)
     overrides = parse_assignments(args.set)
     params = preset(args.preset, overrides, dtype=jnp.float64)
     dt = float(args.dt)
@@ -267,20 +283,30 @@ def run(args) -> int:
                                    scheme=args.scheme, duration=duration, quiet=args.quiet,
                                    policy=_arm_servo if servo else None)
 
-    columns, noise_std = log_columns(t, rows, PLANAR_INPUTS, PLANAR_OUTPUTS, args.noise,
-                                     args.seed)
-
     truth = to_dict(params)
+    if sensor_set is None:
+        columns, noise_std = log_columns(t, rows, PLANAR_INPUTS, PLANAR_OUTPUTS, args.noise,
+                                         args.seed)
+    else:
+        clean, _ = log_columns(t, rows, PLANAR_INPUTS, PLANAR_OUTPUTS + PLANAR_SENSORS, 0.0,
+                               args.seed)
+        measured, noise_std, sensor_truth = sensor_columns(
+            t, clean, sensor_set, 1.0 / float(np.median(dts)), args.seed)
+        columns = {"t": t, **{c: clean[c] for c in PLANAR_INPUTS}, **measured}
+        truth.update(sensor_truth)
     meta = log_metadata(args, truth, overrides, terrain_spec, dt, substeps, rate, duration,
                         noise_std, program, columns,
-                        arm_servo={"K": SERVO_K, "D": SERVO_D} if servo else None)
-    summary = _summary(columns, truth, duration, wall, args.out)
+                        arm_servo={"K": SERVO_K, "D": SERVO_D} if servo else None,
+                        **({} if sensor_set is None else {"sensors": sensor_set}))
+    # The summary and the figure show the run itself (every state, no sensor's noise).
+    run_columns = columns if sensor_set is None else clean
+    summary = _summary(run_columns, truth, duration, wall, args.out)
     if args.out is not None:
         write_log(args.out, columns, meta)
     if args.json is not None:
         write_json(args.json, summary)
     if args.plot is not None:
-        plot_run(args.plot, columns, program, _PLANAR_PANELS)
+        plot_run(args.plot, run_columns, program, _PLANAR_PANELS)
     if not args.quiet:
         print(f"simulate: {len(t)} rows, {duration:g} s, x {summary['distance_m']:+.3f} m, "
               f"final speed {summary['final_vx']:.3f} m/s, wall {wall:.1f} s"

@@ -1,0 +1,117 @@
+"""Sensor parameters a fit estimates beside the rover's physical ones.
+
+- `offset:CHANNEL`: a constant bias of a measured channel (a gyro's zero-rate offset, a
+  potentiometer's mounting angle); the model's prediction of that channel plus the offset is
+  compared with the samples. Its scale is the channel's noise level.
+- `delay:CHANNEL` [s]: the channel's latency; a sample stamped t holds what the model
+  predicts at t - delay, read by linear interpolation between the segment's samples (and
+  extrapolated from its first two before its start). A negative delay is a lead (a clock
+  ahead). Its scale is the sample interval; it is searched within +-MAX_DELAY_SAMPLES.
+
+Unlike a physical parameter either may have either sign and be zero, so both are fitted on a
+linear scale (value = scale * theta) rather than in log space; the interval is
+value +- 1.96 std, and a sensor parameter counts as determined by the data when its std is
+below its scale.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from rover_jax.params import ParameterError
+
+OFFSET = "offset:"
+DELAY = "delay:"
+# The delay search's bound [samples] either side of zero.
+MAX_DELAY_SAMPLES = 10.0
+
+
+def is_offset(name: str) -> bool:
+    return name.startswith(OFFSET)
+
+
+def is_delay(name: str) -> bool:
+    return name.startswith(DELAY)
+
+
+def is_sensor(name: str) -> bool:
+    return is_offset(name) or is_delay(name)
+
+
+def channel_of(name: str) -> str:
+    """The measured channel a sensor parameter belongs to."""
+    return name.split(":", 1)[1]
+
+
+def check_names(names, rover) -> None:
+    """ParameterError (one line) unless every name is a parameter of the rover or the offset
+    of a channel its model predicts, each named once."""
+    known = rover.params.PARAM_NAMES
+    kind = "" if rover.name == "planar" else f"{rover.name} "
+    for n in names:
+        if is_sensor(n):
+            if channel_of(n) not in rover.outputs:
+                raise ParameterError(f"'{n}' in --fit: {channel_of(n)!r} is not a channel the "
+                                     f"{rover.name} model predicts ({', '.join(rover.outputs)})")
+        elif n not in known:
+            raise ParameterError(f"unknown {kind}parameter '{n}' in --fit (known: "
+                                 f"{', '.join(known)}, offset:CHANNEL, delay:CHANNEL)")
+    if len(set(names)) != len(names):
+        raise ParameterError("--fit lists a parameter twice")
+
+
+def split_assignments(params_module, items) -> tuple[dict, dict]:
+    """NAME=VALUE items (--init) as (physical parameters, sensor parameters) dicts."""
+    sensor, physical = {}, []
+    for item in items:
+        name = item.split("=", 1)[0].strip()
+        if is_sensor(name):
+            try:
+                sensor[name] = float(item.split("=", 1)[1])
+            except (IndexError, ValueError):
+                raise ParameterError(f"bad assignment '{item}' (expected NAME=VALUE)") from None
+        else:
+            physical.append(item)
+    return params_module.parse_assignments(physical), sensor
+
+
+def apply(names, channels, scales, theta, pred, dt):
+    """The model's predictions (S, L + 1, C) as the sensors report them: each delayed channel
+    read at t - delay, then each offset added. dt (S, L): the segments' sample intervals.
+    JAX-traceable (names and channels are static)."""
+    for i, n in enumerate(names):
+        if is_delay(n):
+            c = channels.index(channel_of(n))
+            pred = pred.at[..., c].set(_delayed(pred[..., c], scales[i] * theta[i], dt))
+    for i, n in enumerate(names):
+        if is_offset(n):
+            c = channels.index(channel_of(n))
+            pred = pred.at[..., c].add(scales[i] * theta[i])
+    return pred
+
+
+def _delayed(y, delay, dt):
+    """y (S, L + 1) at its sample times t_j read at t_j - delay: linear interpolation at the
+    fractional sample j - delay / h (h each segment's mean interval), extrapolated from the
+    nearest two samples beyond the segment's ends."""
+    n = y.shape[-1]
+    f = jnp.arange(n, dtype=y.dtype)[None, :] - delay / jnp.mean(dt, axis=-1, keepdims=True)
+    k = jnp.clip(jnp.floor(f), 0, n - 2).astype(jnp.int32)
+    w = f - k
+    y0 = jnp.take_along_axis(y, k, axis=-1)
+    y1 = jnp.take_along_axis(y, k + 1, axis=-1)
+    return y0 + w * (y1 - y0)
+
+
+def scale(name: str, channels, sigma, sample_interval: float) -> float:
+    """A sensor parameter's scale: its channel's noise level (offset) or the sample interval
+    (delay)."""
+    if is_offset(name):
+        return float(sigma[list(channels).index(channel_of(name))])
+    return float(sample_interval)
+
+
+def linear_mask(names) -> np.ndarray:
+    """(P,) True for the parameters fitted on a linear scale (the sensor parameters)."""
+    return np.array([is_sensor(n) for n in names], dtype=bool)

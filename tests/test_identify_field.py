@@ -1,0 +1,101 @@
+"""Identification from what a field rover records (`simulate --sensors`): wheel encoders, a
+gyro with a bias and a latency, an accelerometer, struts at 50 Hz, the arm encoder and x at
+10 Hz, with dropouts; no z, pitch, speeds, tyre forces. Parameters away from the preset."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from rover_jax.cli import main
+from rover_jax.logs import read_log, write_log
+from rover_jax.sensors import FIELD
+
+TRUTH = dict(K_F=34000.0, K_R=24000.0, C_F=3300.0, C_R=2400.0, C_x=19000.0, mu=0.72)
+OFFSET, DELAY = 0.01, 0.02  # the gyro's bias [rad/s] and latency [s]
+TERRAIN = "iso8608:C,23"
+FIT = tuple(TRUTH) + ("offset:pitch_rate", "delay:pitch_rate")
+# The tolerances a field log is held to: stiffnesses and C_x 5%, mu 3%, dampings 10%.
+TOLERANCE = dict(K_F=0.05, K_R=0.05, C_x=0.05, mu=0.03, C_F=0.10, C_R=0.10)
+
+
+def _simulate(tmp, name, sensors):
+    spec = tmp / f"{name}.sensors.json"
+    spec.write_text(json.dumps(sensors))
+    path = tmp / f"{name}.csv"
+    sets = ",".join(f"{k}={v}" for k, v in TRUTH.items())
+    assert main(["simulate", "--excite", "--duration", "6", "--terrain", TERRAIN, "--set", sets,
+                 "--seed", "4", "--sensors", str(spec), "--out", str(path), "--quiet"]) == 0
+    return path
+
+
+def _with_dropouts(path):
+    """The IMU and the front encoder silent for 0.25 s twice (a bus dropout)."""
+    lg = read_log(str(path))
+    cols = dict(lg.columns)
+    gap = ((lg.t > 1.6) & (lg.t < 1.85)) | ((lg.t > 4.1) & (lg.t < 4.35))
+    for c in ("pitch_rate", "acc_x", "acc_z", "omega_f"):
+        cols[c] = np.where(gap, np.nan, cols[c])
+    write_log(path, cols, lg.meta)
+    return path
+
+
+@pytest.fixture(scope="module")
+def field_log(tmp_path_factory):
+    sensors = {**FIELD, "pitch_rate": {**FIELD["pitch_rate"], "offset": OFFSET, "delay": DELAY}}
+    return _with_dropouts(_simulate(tmp_path_factory.mktemp("field"), "field", sensors))
+
+
+def _fit(path, tmp):
+    out = tmp / (path.stem + ".json")
+    assert main(["identify", str(path), "--fit", ",".join(FIT), "--json", str(out),
+                 "--no-plots", "--quiet"]) == 0
+    return json.loads(out.read_text())
+
+
+def test_a_field_log_is_read_with_its_rates_and_dropouts(field_log):
+    lg = read_log(str(field_log))
+    taken = {c: int(np.isfinite(lg.columns[c]).sum()) for c in FIELD}
+    n = len(lg.t)
+    assert taken["x"] == pytest.approx(n / 10, abs=1)
+    assert taken["susp_f"] == pytest.approx(n / 2, abs=1)
+    assert taken["omega_r"] == n
+    assert n - 60 < taken["pitch_rate"] < n - 40  # two 0.25 s dropouts at 100 Hz
+    assert not any(c in lg.columns for c in ("z", "pitch", "vx", "fx_f"))
+    assert lg.meta["truth"]["offset:pitch_rate"] == OFFSET
+    assert lg.meta["truth"]["delay:pitch_rate"] == DELAY
+
+
+def test_a_field_log_is_identified_with_the_gyro_bias_and_latency(field_log, tmp_path):
+    out = _fit(field_log, tmp_path)
+    par = out["parameters"]
+    for n, tol in TOLERANCE.items():
+        assert abs(par[n]["value"] / TRUTH[n] - 1) < tol, (n, par[n])
+    assert abs(par["offset:pitch_rate"]["value"] - OFFSET) < 0.003
+    truth = {**TRUTH, "offset:pitch_rate": OFFSET, "delay:pitch_rate": DELAY}
+    for n, v in truth.items():
+        lo, hi = par[n]["ci95"]
+        assert lo <= v <= hi, (n, par[n])
+        assert par[n]["identifiable"], n
+    assert out["adequate"] and out["converged"], out["warnings"]
+    # The bias and a physical parameter are estimated together: their correlation is there.
+    names = out["correlation"]["names"]
+    assert "offset:pitch_rate" in names and np.isfinite(out["correlation"]["matrix"]).all()
+
+
+@pytest.mark.slow
+def test_a_log_at_three_rates_with_gaps_fits_as_well_as_every_sample(field_log, tmp_path):
+    """The same run, noise and sensors with every channel at 100 Hz and no dropout: the
+    three-rate log's estimates agree with it within their intervals, and neither misses."""
+    every = {c: {k: v for k, v in s.items() if k != "rate"} for c, s in FIELD.items()}
+    every["pitch_rate"] = {**every["pitch_rate"], "offset": OFFSET, "delay": DELAY}
+    full = _fit(_simulate(tmp_path, "every", every), tmp_path)
+    sparse = _fit(field_log, tmp_path)
+    truth = {**TRUTH, "offset:pitch_rate": OFFSET, "delay:pitch_rate": DELAY}
+    for n, v in truth.items():
+        a, b = sparse["parameters"][n], full["parameters"][n]
+        assert a["ci95"][0] <= v <= a["ci95"][1] and b["ci95"][0] <= v <= b["ci95"][1], n
+        assert abs(a["value"] - b["value"]) < 1.96 * np.hypot(a["std"], b["std"]), n
+    assert sparse["adequate"] and full["adequate"]
