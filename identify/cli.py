@@ -10,7 +10,8 @@ from importlib import resources
 import numpy as np
 
 from rover_jax.extras import figures_wanted
-from rover_jax.logs import find_sidecar, read_log
+from rover_jax.bags import read
+from rover_jax.logs import find_sidecar
 
 from . import rovers as rovers_mod
 from . import sensors
@@ -40,7 +41,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                     "standard errors, 95% intervals and an identifiability report. "
                     "With no LOG it fits the example log shipped with the package (about a "
                     "minute on a 2-core machine, most of it compiling).")
-    p.add_argument("logs", nargs="*", metavar="LOG", help="log files (.csv, .npz, .parquet)")
+    p.add_argument("logs", nargs="*", metavar="LOG",
+                   help="log files (.csv, .npz, .parquet) or ROS bags (a bag folder, .mcap, .bag)")
+    p.add_argument("--topics", metavar="MAP.json", default=None,
+                   help="for ROS bags: which topic and field gives each column (default: the "
+                        "common case, rover_jax/bags.py DEFAULT_TOPICS)")
     p.add_argument("--rover", choices=("planar", "four-wheel"), default=None,
                    help="rover model that made the logs (default: what the logs' metadata "
                         "says, else planar); four-wheel: the general-motion rover of "
@@ -133,7 +138,7 @@ def run(args) -> int:
         raise UsageError("--dt and --segment must be positive")
     # Every log validated before any work (a planar log given as four-wheel is missing
     # the torque_fl.. and steer_fl.. columns, and says so).
-    logs = [read_log(p, rover=rover.log_kind) for p in paths]
+    logs = [read(p, args.topics, rover=rover.log_kind) for p in paths]
     if rover is rovers_mod.FOUR_WHEEL:
         for lg in logs:
             if float(np.max(np.abs(np.asarray(terrain_for_log(lg, args.terrain).heights)))) > 0:

@@ -28,6 +28,7 @@ COMPILE_BOUND_COMMANDS = ("identify", "simulate", "reproduce")
 # Subcommand modules, in the order they appear in --help.
 SUBCOMMAND_MODULES = (
     "rover_jax.simulate",
+    "rover_jax.convert",
     "identify.cli",
     "tune.cli",
     "rover_jax.reproduce",

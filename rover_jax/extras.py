@@ -17,7 +17,7 @@ from .errors import InputError
 __all__ = ["EXTRAS", "MissingExtra", "available", "require", "skipped_note", "figures_wanted"]
 
 # extra -> the module it installs.
-EXTRAS = {"plot": "matplotlib", "parquet": "pyarrow"}
+EXTRAS = {"plot": "matplotlib", "parquet": "pyarrow", "ros": "rosbags"}
 
 
 class MissingExtra(InputError):

@@ -36,6 +36,7 @@ __all__ = [
     "ANGLE_COLUMNS",
     "INPUT_COLUMNS",
     "SI_UNITS",
+    "validate_columns",
     "LOG_FORMATS",
 ]
 
@@ -329,8 +330,10 @@ def _check_units(path: str, meta: dict, columns: dict) -> None:
             raise LogError(path, f"is in {unit}; rover-jax logs are SI ({want})", column=c)
 
 
-def _validate(path: str, columns: dict[str, np.ndarray], meta: dict, rover: str,
-              schedule: bool = False) -> None:
+def validate_columns(path: str, columns: dict[str, np.ndarray], meta: dict, rover: str,
+                     schedule: bool = False) -> None:
+    """LogError (one line) unless `columns` are a log a fit can use (the checks of
+    `read_log`); rover "planar" or "four_wheel"."""
     lengths = {c: a.shape[0] for c, a in columns.items()}
     if not columns:
         raise LogError(path, "no columns")
@@ -410,7 +413,7 @@ def read_log(path, rover: str = "planar", *, schedule: bool = False) -> Log:
     else:
         columns, meta = _read_parquet(path)
     meta = {**meta, **_read_sidecar(path)}
-    _validate(path, columns, meta, rover, schedule)
+    validate_columns(path, columns, meta, rover, schedule)
     return Log(columns=columns, meta=meta, path=path, rover=rover)
 
 
