@@ -126,7 +126,8 @@ def run(args) -> int:
     if not fit:
         raise UsageError("--fit lists no parameter")
     sensors.check_names(fit, rover)
-    overrides = pm.parse_assignments(args.set)
+    set_physical, set_sensors = sensors.split_assignments(pm, args.set)
+    overrides = {**set_physical, **set_sensors}
     init_physical, init_sensors = sensors.split_assignments(pm, args.init)
     init = {**init_physical, **init_sensors}
     clash = sorted(set(overrides) & set(fit))

@@ -18,7 +18,7 @@ import math
 import numpy as np
 
 from rover_jax import terrain as terrain_mod
-from rover_jax.logs import Log, LogError
+from rover_jax.logs import Log, LogError, current_of
 
 from . import rovers as rovers_mod
 from .rovers import RoverID
@@ -45,6 +45,9 @@ class Segments:
     terrains: list
     n_samples: int  # real (unpadded) measurement samples counted, all channels
     rover: RoverID = rovers_mod.PLANAR
+    # (S, M) True where the segment's input column is a motor current (torque = k_t times
+    # it), not a torque; None: every input is what the model takes.
+    current: np.ndarray | None = None
 
 
 def check_logs(logs: list[Log], rover: RoverID) -> None:
@@ -52,7 +55,7 @@ def check_logs(logs: list[Log], rover: RoverID) -> None:
     and at least one column the rover's model predicts."""
     for lg in logs:
         for c in rover.required_inputs(lg.meta):
-            if c not in lg.columns:
+            if c not in lg.columns and current_of(c) not in lg.columns:
                 raise LogError(lg.path, f"required input column of the {rover.name} rover is "
                                         "missing", column=c)
         if not any(c in lg.columns for c in rover.outputs):
@@ -71,7 +74,8 @@ def build_segments(logs: list[Log], terrains: list, segment_seconds: float, para
     dts = np.concatenate([np.diff(lg.t) for lg in logs])
     L = max(2, int(round(segment_seconds / float(np.median(dts)))))
     typical_dt = float(np.median(dts))
-    rows = dict(t=[], dt=[], u=[], us=[], y=[], mask=[], ti=[], li=[], nxt=[], guess=[])
+    rows = dict(t=[], dt=[], u=[], us=[], y=[], mask=[], ti=[], li=[], nxt=[], guess=[],
+                current=[])
     n_samples = 0
     for li, lg in enumerate(logs):
         t = lg.t
@@ -80,8 +84,12 @@ def build_segments(logs: list[Log], terrains: list, segment_seconds: float, para
         n_seg = max(1, math.ceil(K / L))
         starts = np.arange(n_seg) * L
         guess = np.asarray(rover.guess_states(lg, starts, params, terrains[li]))
-        u_all = np.stack([lg.columns[c] if c in lg.columns else np.full(n, np.nan)
-                          for c in rover.inputs], axis=1)
+        # A torque the log does not have may be given by its motor current (k_t applied in
+        # the model, identify/problem.py).
+        by_current = [c not in lg.columns and current_of(c) in lg.columns for c in rover.inputs]
+        u_all = np.stack([lg.columns[current_of(c)] if cur else
+                          lg.columns[c] if c in lg.columns else np.full(n, np.nan)
+                          for c, cur in zip(rover.inputs, by_current)], axis=1)
         # A sample not taken (NaN, docs/interfaces.md) is masked like a column the log lacks.
         y_all = np.stack([lg.columns[c] if c in lg.columns else np.full(n, np.nan)
                           for c in channels], 1)
@@ -116,6 +124,7 @@ def build_segments(logs: list[Log], terrains: list, segment_seconds: float, para
             rows["li"].append(li)
             rows["nxt"].append(base + j + 1 if j + 1 < n_seg else -1)
             rows["guess"].append(guess[:, j])
+            rows["current"].append(by_current)
     # Logs may bring different numbers of candidates: pad with each segment's first.
     K = max(g.shape[0] for g in rows["guess"])
     candidates = np.stack([np.concatenate([g, np.repeat(g[:1], K - g.shape[0], 0)])
@@ -127,7 +136,8 @@ def build_segments(logs: list[Log], terrains: list, segment_seconds: float, para
         log_index=np.array(rows["li"]), next_segment=np.array(rows["nxt"]),
         state_guess=candidates[0], state_candidates=candidates, channels=channels,
         terrains=terrains,
-        n_samples=n_samples, rover=rover)
+        n_samples=n_samples, rover=rover,
+        current=np.array(rows["current"], bool) if np.any(rows["current"]) else None)
 
 
 def terrain_for_log(log: Log, default_spec: str = "flat"):

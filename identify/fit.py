@@ -196,9 +196,15 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     pm = rover.params
     fit = tuple(rover.default_fit if fit is None else fit)
     sensors.check_names(fit, rover)
+    overrides = dict(overrides or {})
+    k_t_fixed = overrides.pop(sensors.K_T, None)
+    if any(sensors.is_sensor(k) for k in overrides):
+        raise ParameterError("--set fixes physical parameters and k_t; a sensor's offset or "
+                             "delay is fitted (--fit) or left out")
     base = pm.preset(preset, overrides)
     init = dict(init or {})
-    init_sensors = {k: float(init.pop(k)) for k in list(init) if sensors.is_sensor(k)}
+    init_sensors = {k: float(init.pop(k)) for k in list(init)
+                    if sensors.is_sensor(k) or k == sensors.K_T}
     if any(k not in fit for k in init_sensors):
         raise ParameterError("--init gives " + ", ".join(k for k in init_sensors if k not in fit)
                              + ", which --fit does not fit")
@@ -258,7 +264,14 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     else:
         sigma = np.array([sample_noise[c] for c in channels])
 
-    problem = Problem(seg, base, fit, sigma, substeps, scheme)
+    k_t = init_sensors.get(sensors.K_T) if sensors.K_T in fit else k_t_fixed
+    if seg.current is not None and k_t is None:
+        raise ParameterError("the logs record motor currents instead of torques: fit k_t "
+                             "(--fit ...,k_t with a start value --init k_t=V [N m/A]) or fix "
+                             "it (--set k_t=V)")
+    if sensors.K_T in fit and seg.current is None:
+        raise ParameterError("k_t in --fit: the logs record torques, not motor currents")
+    problem = Problem(seg, base, fit, sigma, substeps, scheme, k_t=k_t)
     P = problem.P
     N = problem.N
     rows_per_seg = seg.mask[0].size

@@ -35,17 +35,24 @@ from .rovers import RoverID
 
 def _params(base, names, ref_values, theta):
     return base.replace(**{n: ref_values[i] * jnp.exp(theta[i]) for i, n in enumerate(names)
-                           if not sensors.is_sensor(n)})
+                           if sensors.is_rover_parameter(n)})
 
 
 def _keep_state(params, ref, terrain, law, command, state):
     return state
 
 
-def _segment_outputs(theta, states, ref_values, base, terrains, inputs, u_sample, names,
-                     channels, substeps, scheme, rover):
-    """Model outputs (S, L + 1, C) of every segment and its end state (S, N)."""
+def _segment_outputs(theta, states, ref_values, base, terrains, inputs, u_sample, current, k_t,
+                     names, channels, substeps, scheme, rover):
+    """Model outputs (S, L + 1, C) of every segment and its end state (S, N). current (S, M):
+    1 where an input column is a motor current, which k_t (fitted, else the fixed `k_t`)
+    turns into the torque; None where every input is a torque."""
     params = _params(base, names, ref_values, theta)
+    if current is not None:
+        kt = sensors.motor_constant(names, ref_values, theta, k_t)
+        scale = (1.0 + current * (kt - 1.0))[:, None, :]
+        inputs = Inputs(t=inputs.t, dt=inputs.dt, u=inputs.u * scale)
+        u_sample = u_sample * scale
     model = rover.rover
     ref = model.reference(params)
     law = model.default_law()
@@ -83,14 +90,14 @@ _outputs_jit = jax.jit(_segment_outputs, static_argnames=_STATIC)
 
 
 @functools.partial(jax.jit, static_argnames=_STATIC)
-def _tangents_jit(theta, states, ref_values, base, terrains, inputs, u_sample, names, channels,
-                  substeps, scheme, rover):
+def _tangents_jit(theta, states, ref_values, base, terrains, inputs, u_sample, current, k_t,
+                  names, channels, substeps, scheme, rover):
     P, S, N = theta.shape[0], states.shape[0], states.shape[1]
     d_theta = jnp.concatenate([jnp.eye(P), jnp.zeros((N, P))])
     d_states = jnp.concatenate([jnp.zeros((P, S, N)),
                                 jnp.broadcast_to(jnp.eye(N)[:, None, :], (N, S, N))])
     f = lambda th, st: _segment_outputs(th, st, ref_values, base, terrains, inputs, u_sample,
-                                        names, channels, substeps, scheme, rover)
+                                        current, k_t, names, channels, substeps, scheme, rover)
     primal, tangents = jax.vmap(lambda a, b: jax.jvp(f, (theta, states), (a, b)))(d_theta, d_states)
     return jax.tree_util.tree_map(lambda a: a[0], primal), tangents
 
@@ -124,7 +131,9 @@ class Problem:
 
     def __init__(self, segments: Segments, base, fit_names: tuple[str, ...],
                  sigma: np.ndarray, substeps: int, scheme: str = "imex",
-                 continuity_weight: float = 1.0):
+                 continuity_weight: float = 1.0, k_t: float | None = None):
+        """k_t: the motor constant [N m/A] of logs that record currents: its start value
+        when `k_t` is fitted, else its fixed value."""
         self.seg = segments
         self.rover: RoverID = segments.rover
         self.N = self.rover.state_size
@@ -137,7 +146,10 @@ class Problem:
         h = float(np.median(segments.dt))
         self.ref_values = np.array([
             sensors.scale(n, segments.channels, sigma, h) if sensors.is_sensor(n)
-            else float(getattr(base, n)) for n in self.names])
+            else float(k_t) if n == sensors.K_T else float(getattr(base, n)) for n in self.names])
+        self._current = (None if segments.current is None
+                         else jnp.asarray(segments.current, dtype=float))
+        self._k_t = jnp.asarray(1.0 if k_t is None else float(k_t))
         self.substeps = int(substeps)
         self.scheme = scheme
         self.sigma = np.asarray(sigma, dtype=float)
@@ -160,12 +172,14 @@ class Problem:
         """Arguments of the compiled programs. slots: the segment each of the S rollout slots
         runs from its row of `states` (None: segment k in slot k)."""
         terrains, inputs, u_sample = self._terrains, self._inputs, self._u_sample
+        current = self._current
         if slots is not None:
             terrains, inputs = (jax.tree_util.tree_map(lambda a: a[slots], tree)
                                 for tree in (terrains, inputs))
             u_sample = u_sample[slots]
+            current = None if current is None else current[slots]
         return (jnp.asarray(theta), jnp.asarray(states), jnp.asarray(self.ref_values),
-                self.base, terrains, inputs, u_sample)
+                self.base, terrains, inputs, u_sample, current, self._k_t)
 
     def lower_outputs(self, theta, states):
         """The forward model's program (every segment's outputs and end state) lowered at this

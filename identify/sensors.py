@@ -23,6 +23,9 @@ from rover_jax.params import ParameterError
 
 OFFSET = "offset:"
 DELAY = "delay:"
+# The wheel motors' torque constant [N m/A], for logs that record currents instead of
+# torques; positive, so fitted in log space like a physical parameter.
+K_T = "k_t"
 # The delay search's bound [samples] either side of zero.
 MAX_DELAY_SAMPLES = 10.0
 
@@ -39,9 +42,23 @@ def is_sensor(name: str) -> bool:
     return is_offset(name) or is_delay(name)
 
 
+def is_rover_parameter(name: str) -> bool:
+    """Whether `name` is a field of the rover's parameters (not an instrument's: an offset,
+    a delay, k_t)."""
+    return not (is_sensor(name) or name == K_T)
+
+
 def channel_of(name: str) -> str:
     """The measured channel a sensor parameter belongs to."""
     return name.split(":", 1)[1]
+
+
+def motor_constant(names, ref_values, theta, fixed):
+    """k_t: from theta where it is fitted (log space about its start), else `fixed`."""
+    if K_T in names:
+        i = list(names).index(K_T)
+        return ref_values[i] * jnp.exp(theta[i])
+    return fixed
 
 
 def check_names(names, rover) -> None:
@@ -54,25 +71,32 @@ def check_names(names, rover) -> None:
             if channel_of(n) not in rover.outputs:
                 raise ParameterError(f"'{n}' in --fit: {channel_of(n)!r} is not a channel the "
                                      f"{rover.name} model predicts ({', '.join(rover.outputs)})")
+        elif n == K_T:
+            if rover.name != "planar":
+                raise ParameterError(f"k_t in --fit: the {rover.name} rover's logs give torques")
         elif n not in known:
             raise ParameterError(f"unknown {kind}parameter '{n}' in --fit (known: "
-                                 f"{', '.join(known)}, offset:CHANNEL, delay:CHANNEL)")
+                                 f"{', '.join(known)}, k_t, offset:CHANNEL, delay:CHANNEL)")
     if len(set(names)) != len(names):
         raise ParameterError("--fit lists a parameter twice")
 
 
 def split_assignments(params_module, items) -> tuple[dict, dict]:
-    """NAME=VALUE items (--init) as (physical parameters, sensor parameters) dicts."""
+    """NAME=VALUE items (--set, --init; each may hold several, comma-separated) as (physical
+    parameters, sensor parameters and k_t) dicts."""
     sensor, physical = {}, []
-    for item in items:
-        name = item.split("=", 1)[0].strip()
-        if is_sensor(name):
+    for item in items or ():
+        for part in str(item).split(","):
+            name = part.split("=", 1)[0].strip()
+            if not (is_sensor(name) or name == K_T):
+                physical.append(part)
+                continue
             try:
-                sensor[name] = float(item.split("=", 1)[1])
+                sensor[name] = float(part.split("=", 1)[1])
             except (IndexError, ValueError):
-                raise ParameterError(f"bad assignment '{item}' (expected NAME=VALUE)") from None
-        else:
-            physical.append(item)
+                raise ParameterError(f"bad assignment '{part.strip()}' (expected NAME=VALUE)") from None
+            if name == K_T and not sensor[name] > 0:
+                raise ParameterError(f"k_t must be positive, got {sensor[name]:g}")
     return params_module.parse_assignments(physical), sensor
 
 

@@ -37,6 +37,7 @@ __all__ = [
     "INPUT_COLUMNS",
     "SI_UNITS",
     "validate_columns",
+    "current_of",
     "LOG_FORMATS",
 ]
 
@@ -74,6 +75,15 @@ ANGLE_COLUMNS = frozenset(
 
 # Columns that must be complete (no missing sample): what a fit replays as the held command.
 INPUT_COLUMNS = frozenset(PLANAR_INPUTS + FOUR_WHEEL_INPUTS + ("current_f", "current_r"))
+
+# A planar wheel's motor current stands in for its torque (torque = k_t * current).
+CURRENT_OF = {"torque_f": "current_f", "torque_r": "current_r"}
+
+
+def current_of(torque_column: str) -> str | None:
+    """The current column that may replace a torque input column, None where none may."""
+    return CURRENT_OF.get(torque_column)
+
 
 _ROVERS = {
     "planar": (PLANAR_INPUTS, PLANAR_OUTPUTS + PLANAR_SENSORS),
@@ -379,7 +389,7 @@ def validate_columns(path: str, columns: dict[str, np.ndarray], meta: dict, rove
         return
     required = [c for c in inputs if not (c == "torque_arm" and meta.get("arm_locked"))]
     for c in required:
-        if c not in columns:
+        if c not in columns and current_of(c) not in columns:
             hint = " (or set \"arm_locked\": true in the metadata)" if c == "torque_arm" else ""
             raise LogError(path, f"required input column is missing{hint}", column=c)
     if not any(c in columns for c in outputs):

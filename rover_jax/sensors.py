@@ -3,7 +3,8 @@ constant offset and latency (docs/interfaces.md, Sensor channels; `simulate --se
 
 A sensor set is a JSON object {CHANNEL: {"rate": HZ, "noise": STD, "offset": BIAS, "delay": S}}
 (every key optional: rate defaults to the log's rate, the others to 0; noise and offset in the
-channel's SI unit). `FIELD` is what a field rover of this kind records: wheel encoders, a
+channel's SI unit), and optionally "k_t": K [N m/A]: the wheel motors then log their currents
+(`current_f`, `current_r` = torque / K) instead of their torques. `FIELD` is what a field rover of this kind records: wheel encoders, a
 chassis IMU (gyro with a bias, accelerometer), strut potentiometers, the arm joint encoder and
 a position from visual odometry at 10 Hz; no z, pitch, speeds or tyre forces.
 """
@@ -48,6 +49,11 @@ def load_sensors(spec: str, channels) -> dict:
         raise UsageError(f"--sensors {spec}: expected a JSON object of channels")
     out = {}
     for c, s in raw.items():
+        if c == "k_t":
+            if not isinstance(s, (int, float)) or not (math.isfinite(s) and s > 0):
+                raise UsageError(f"--sensors {spec}: k_t must be a positive number, got {s!r}")
+            out[c] = float(s)
+            continue
         if c not in channels:
             raise UsageError(f"--sensors {spec}: unknown channel '{c}' (known: {', '.join(channels)})")
         if not isinstance(s, dict) or any(k not in _KEYS for k in s):
@@ -76,6 +82,8 @@ def sensor_columns(t: np.ndarray, rows: dict, sensors: dict, log_rate: float, se
     rng = np.random.default_rng([int(seed), 3])
     columns, noise_std, truth = {}, {}, {}
     for c, s in sensors.items():
+        if c == "k_t":
+            continue
         clean = np.asarray(rows[c], dtype=float)
         delay = s.get("delay", 0.0)
         if delay > 0:
@@ -93,3 +101,14 @@ def sensor_columns(t: np.ndarray, rows: dict, sensors: dict, log_rate: float, se
         if "delay" in s:
             truth[f"delay:{c}"] = s["delay"]
     return columns, noise_std, truth
+
+
+def motor_columns(rows: dict, inputs, sensors: dict) -> tuple[dict, dict]:
+    """(columns, truth) of the inputs: the torques as recorded, or with "k_t" in the set the
+    wheel motors' currents (torque / k_t; the arm's torque stays) and truth's k_t."""
+    k_t = sensors.get("k_t")
+    if k_t is None:
+        return {c: rows[c] for c in inputs}, {}
+    currents = {"torque_f": "current_f", "torque_r": "current_r"}
+    return ({currents.get(c, c): rows[c] / k_t if c in currents else rows[c] for c in inputs},
+            {"k_t": k_t})

@@ -31,7 +31,7 @@ from .params import PARAM_NAMES, PRESETS, parse_assignments, preset, to_dict
 from .rollout import initial_state
 from .recording import (log_columns, log_metadata, plot_run, replay_schedule, run_with_progress,
                         uniform_schedule, write_json)
-from .sensors import load_sensors, sensor_columns
+from .sensors import load_sensors, motor_columns, sensor_columns
 from .terrain import TERRAIN_KINDS, parse_terrain_spec
 
 # Arm PD servo about the reference angle (docs/model.md has no arm controller for open-loop runs):
@@ -292,8 +292,9 @@ def run(args) -> int:
                                args.seed)
         measured, noise_std, sensor_truth = sensor_columns(
             t, clean, sensor_set, 1.0 / float(np.median(dts)), args.seed)
-        columns = {"t": t, **{c: clean[c] for c in PLANAR_INPUTS}, **measured}
-        truth.update(sensor_truth)
+        motors, motor_truth = motor_columns(clean, PLANAR_INPUTS, sensor_set)
+        columns = {"t": t, **motors, **measured}
+        truth.update(sensor_truth, **motor_truth)
     meta = log_metadata(args, truth, overrides, terrain_spec, dt, substeps, rate, duration,
                         noise_std, program, columns,
                         arm_servo={"K": SERVO_K, "D": SERVO_D} if servo else None,

@@ -21,12 +21,13 @@ FIT = tuple(TRUTH) + ("offset:pitch_rate", "delay:pitch_rate")
 TOLERANCE = dict(K_F=0.05, K_R=0.05, C_x=0.05, mu=0.03, C_F=0.10, C_R=0.10)
 
 
-def _simulate(tmp, name, sensors):
+def _simulate(tmp, name, sensors, duration=6):
     spec = tmp / f"{name}.sensors.json"
     spec.write_text(json.dumps(sensors))
     path = tmp / f"{name}.csv"
     sets = ",".join(f"{k}={v}" for k, v in TRUTH.items())
-    assert main(["simulate", "--excite", "--duration", "6", "--terrain", TERRAIN, "--set", sets,
+    assert main(["simulate", "--excite", "--duration", str(duration), "--terrain", TERRAIN,
+                 "--set", sets,
                  "--seed", "4", "--sensors", str(spec), "--out", str(path), "--quiet"]) == 0
     return path
 
@@ -99,3 +100,31 @@ def test_a_log_at_three_rates_with_gaps_fits_as_well_as_every_sample(field_log, 
         assert a["ci95"][0] <= v <= a["ci95"][1] and b["ci95"][0] <= v <= b["ci95"][1], n
         assert abs(a["value"] - b["value"]) < 1.96 * np.hypot(a["std"], b["std"]), n
     assert sparse["adequate"] and full["adequate"]
+
+
+@pytest.fixture(scope="module")
+def current_log(tmp_path_factory):
+    """A short field log whose wheel motors record currents (k_t = 0.6 N m/A), no torques."""
+    return _simulate(tmp_path_factory.mktemp("currents"), "currents", {**FIELD, "k_t": 0.6},
+                     duration=3)
+
+
+def test_a_log_of_motor_currents_needs_k_t_and_says_so(current_log, tmp_path, capsys):
+    lg = read_log(str(current_log))
+    assert "current_f" in lg.columns and "torque_f" not in lg.columns
+    assert lg.meta["truth"]["k_t"] == 0.6
+    out = tmp_path / "x.json"
+    assert main(["identify", str(current_log), "--json", str(out), "--no-plots"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--init k_t=" in err[0] and "--set k_t=" in err[0], err
+    assert not out.exists()
+
+
+def test_the_motor_constant_is_fitted_from_currents(current_log, tmp_path):
+    out = tmp_path / "kt.json"
+    assert main(["identify", str(current_log), "--fit", "K_F,C_x,mu,k_t", "--init", "k_t=0.45",
+                 "--json", str(out), "--no-plots", "--quiet"]) == 0
+    par = json.loads(out.read_text())["parameters"]
+    assert abs(par["k_t"]["value"] / 0.6 - 1) < 0.03, par["k_t"]
+    assert par["k_t"]["ci95"][0] <= 0.6 <= par["k_t"]["ci95"][1], par["k_t"]
+    assert abs(par["K_F"]["value"] / TRUTH["K_F"] - 1) < 0.05, par["K_F"]
