@@ -15,8 +15,8 @@ from rover_jax.logs import find_sidecar
 
 from . import rovers as rovers_mod
 from . import sensors
-from .data import terrain_for_log
-from .fit import fit_logs
+from .data import records_currents, terrain_for_log
+from .fit import check_motor_constant, fit_logs
 
 
 def example_log_path() -> str:
@@ -145,6 +145,7 @@ def run(args) -> int:
             if float(np.max(np.abs(np.asarray(terrain_for_log(lg, args.terrain).heights)))) > 0:
                 raise UsageError(f"{lg.path}: the four-wheel rover moves in the horizontal "
                                  "plane; its terrain must be flat")
+    check_motor_constant(any(records_currents(lg, rover) for lg in logs), fit, overrides, init)
     truth = logs[0].meta.get("truth") if len(logs) == 1 else None
     draw = figures_wanted(args.no_plots)
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))

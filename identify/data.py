@@ -50,6 +50,11 @@ class Segments:
     current: np.ndarray | None = None
 
 
+def records_currents(log: Log, rover: RoverID) -> bool:
+    """Whether the log gives a wheel motor's current in place of its torque."""
+    return any(c not in log.columns and current_of(c) in log.columns for c in rover.inputs)
+
+
 def check_logs(logs: list[Log], rover: RoverID) -> None:
     """LogError (one line: file, column) unless every log has the rover's required inputs
     and at least one column the rover's model predicts."""

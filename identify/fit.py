@@ -35,7 +35,7 @@ from rover_jax.params import ParameterError
 
 from . import rovers as rovers_mod
 from . import sensors
-from .data import build_segments, check_logs, terrain_for_log
+from .data import build_segments, check_logs, records_currents, terrain_for_log
 from .jacobian import gram, restrict, rmatvec, scale_rows
 from .problem import Problem
 from .rovers import RoverID
@@ -147,6 +147,18 @@ class FitResult:
         out["rover"] = self.problem.rover.name
         out["seconds"] = float(self.seconds)
         return out
+
+
+def check_motor_constant(currents: bool, fit, overrides: dict, init: dict) -> None:
+    """ParameterError (one line) unless k_t is known where logs record currents
+    (`currents`): fitted from a start value, or fixed; and fitted only where they do."""
+    if currents and not ((sensors.K_T in fit and sensors.K_T in init)
+                         or (sensors.K_T not in fit and sensors.K_T in overrides)):
+        raise ParameterError("the logs record motor currents instead of torques: fit k_t "
+                             "(--fit ...,k_t with a start value --init k_t=V [N m/A]) or fix "
+                             "it (--set k_t=V)")
+    if sensors.K_T in fit and not currents:
+        raise ParameterError("k_t in --fit: the logs record torques, not motor currents")
 
 
 def _noise_from_meta(logs, channels):
@@ -265,12 +277,9 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
         sigma = np.array([sample_noise[c] for c in channels])
 
     k_t = init_sensors.get(sensors.K_T) if sensors.K_T in fit else k_t_fixed
-    if seg.current is not None and k_t is None:
-        raise ParameterError("the logs record motor currents instead of torques: fit k_t "
-                             "(--fit ...,k_t with a start value --init k_t=V [N m/A]) or fix "
-                             "it (--set k_t=V)")
-    if sensors.K_T in fit and seg.current is None:
-        raise ParameterError("k_t in --fit: the logs record torques, not motor currents")
+    check_motor_constant(any(records_currents(lg, rover) for lg in logs), fit,
+                         {**overrides, **({} if k_t_fixed is None else {sensors.K_T: k_t_fixed})},
+                         init_sensors)
     problem = Problem(seg, base, fit, sigma, substeps, scheme, k_t=k_t)
     P = problem.P
     N = problem.N

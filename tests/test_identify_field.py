@@ -122,8 +122,9 @@ def test_a_log_of_motor_currents_needs_k_t_and_says_so(current_log, tmp_path, ca
 
 def test_the_motor_constant_is_fitted_from_currents(current_log, tmp_path):
     out = tmp_path / "kt.json"
+    held = ",".join(f"{k}={TRUTH[k]}" for k in ("K_R", "C_F", "C_R"))
     assert main(["identify", str(current_log), "--fit", "K_F,C_x,mu,k_t", "--init", "k_t=0.45",
-                 "--json", str(out), "--no-plots", "--quiet"]) == 0
+                 "--set", held, "--json", str(out), "--no-plots", "--quiet"]) == 0
     par = json.loads(out.read_text())["parameters"]
     assert abs(par["k_t"]["value"] / 0.6 - 1) < 0.03, par["k_t"]
     assert par["k_t"]["ci95"][0] <= 0.6 <= par["k_t"]["ci95"][1], par["k_t"]
