@@ -238,6 +238,9 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     if unmeasured:
         raise ParameterError(f"{', '.join(unmeasured)} in --fit: the logs do not measure "
                              f"{', '.join(sensors.channel_of(n) for n in unmeasured)}")
+    seg.mask = sensors.delay_mask(fit, seg.channels, seg.mask)
+    seg.y = np.where(seg.mask, seg.y, 0.0)
+    seg.n_samples = int(seg.mask.sum())
     log_dt = float(np.median(np.concatenate([np.diff(lg.t) for lg in logs])))
     substeps = max(1, int(round(log_dt / dt)))
     channels = seg.channels
@@ -298,7 +301,7 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     physical = ~problem.linear
     lower[:P][physical], upper[:P][physical] = -np.log(_BOUND_FACTOR), np.log(_BOUND_FACTOR)
     delays = np.array([sensors.is_delay(n) for n in fit], bool)
-    lower[:P][delays], upper[:P][delays] = -sensors.MAX_DELAY_SAMPLES, sensors.MAX_DELAY_SAMPLES
+    lower[:P][delays], upper[:P][delays] = 0.0, sensors.MAX_DELAY_SAMPLES
 
     def say(text):
         if stage is not None:

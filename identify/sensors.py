@@ -4,9 +4,12 @@
   potentiometer's mounting angle); the model's prediction of that channel plus the offset is
   compared with the samples. Its scale is the channel's noise level.
 - `delay:CHANNEL` [s]: the channel's latency; a sample stamped t holds what the model
-  predicts at t - delay, read by linear interpolation between the segment's samples (and
-  extrapolated from its first two before its start). A negative delay is a lead (a clock
-  ahead). Its scale is the sample interval; it is searched within +-MAX_DELAY_SAMPLES.
+  predicts at t - delay, read by linear interpolation between the segment's samples. It is
+  searched within [0, MAX_DELAY_SAMPLES] sample intervals, and the channel's first
+  MAX_DELAY_SAMPLES samples of every segment are not compared (`delay_mask`): for them t -
+  delay may fall before the segment's start, where the segment has no prediction (an
+  extrapolation there misfits a fast signal: a gyro's at a wheel burst read 1.8x its noise).
+  Its scale is the sample interval.
 
 Unlike a physical parameter either may have either sign and be zero, so both are fitted on a
 linear scale (value = scale * theta) rather than in log space; the interval is
@@ -26,8 +29,8 @@ DELAY = "delay:"
 # The wheel motors' torque constant [N m/A], for logs that record currents instead of
 # torques; positive, so fitted in log space like a physical parameter.
 K_T = "k_t"
-# The delay search's bound [samples] either side of zero.
-MAX_DELAY_SAMPLES = 10.0
+# The delay search's upper bound [sample intervals].
+MAX_DELAY_SAMPLES = 10
 
 
 def is_offset(name: str) -> bool:
@@ -115,10 +118,20 @@ def apply(names, channels, scales, theta, pred, dt):
     return pred
 
 
+def delay_mask(names, channels, mask):
+    """The segments' mask (S, L + 1, C) without the first MAX_DELAY_SAMPLES samples of each
+    delayed channel (see the module docstring)."""
+    mask = mask.copy()
+    for n in names:
+        if is_delay(n):
+            mask[:, :MAX_DELAY_SAMPLES, list(channels).index(channel_of(n))] = False
+    return mask
+
+
 def _delayed(y, delay, dt):
     """y (S, L + 1) at its sample times t_j read at t_j - delay: linear interpolation at the
-    fractional sample j - delay / h (h each segment's mean interval), extrapolated from the
-    nearest two samples beyond the segment's ends."""
+    fractional sample j - delay / h (h each segment's mean interval); samples whose
+    fractional index falls before 0 are masked (`delay_mask`), their value extrapolated."""
     n = y.shape[-1]
     f = jnp.arange(n, dtype=y.dtype)[None, :] - delay / jnp.mean(dt, axis=-1, keepdims=True)
     k = jnp.clip(jnp.floor(f), 0, n - 2).astype(jnp.int32)

@@ -120,6 +120,7 @@ def test_a_log_of_motor_currents_needs_k_t_and_says_so(current_log, tmp_path, ca
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_the_motor_constant_is_fitted_from_currents(current_log, tmp_path):
     out = tmp_path / "kt.json"
     held = ",".join(f"{k}={TRUTH[k]}" for k in ("K_R", "C_F", "C_R"))

@@ -40,3 +40,11 @@ def test_notebook_02_identifies_and_flags(tmp_path, monkeypatch):
     for p in r["figures"]:
         assert (tmp_path / p).exists(), p
     assert (tmp_path / "nb02_out" / "log_channels.png").exists()
+    # The shipped field log (sensors at their own rates, a gyro bias and latency): the
+    # stiffnesses and mu near the truth, the bias to 0.003 rad/s, the latency to half a
+    # sample, the truth inside every interval.
+    err, truth = r["field_error"], r["field_truth"]
+    for n, tol in (("K_F", 0.05), ("K_R", 0.05), ("mu", 0.03)):
+        assert abs(err[n] / truth[n]) < tol, (n, err[n])
+    assert abs(err["offset:pitch_rate"]) < 0.003 and abs(err["delay:pitch_rate"]) < 0.005, err
+    assert all(r["field_covered"].values()), r["field_covered"]
