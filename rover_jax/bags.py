@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from .extras import MissingExtra
-from .logs import INPUT_COLUMNS, Log, LogError, find_sidecar, read_log, validate_columns
+from .logs import INPUT_COLUMNS, Log, LogError, read_log, read_sidecar, validate_columns
 
 # Stamps are placed on this grid [s]; samples that fall on the same point share a row.
 STAMP_RESOLUTION = 1e-4
@@ -145,23 +145,9 @@ def read_bag(path, topics: str | None = None, rover: str = "planar") -> Log:
     if empty:
         raise LogError(where, f"topic '{mapping[empty[0]]['topic']}' has no messages",
                        column=empty[0])
-    return Log(columns=_table(path, samples, rover), meta=_sidecar(path), path=path, rover=rover)
-
-
-def _sidecar(path: str) -> dict:
-    """A bag's metadata (noise levels, terrain...) from `BAG.meta.json` beside it, as for a
-    table."""
-    side = find_sidecar(path.rstrip(os.sep))
-    if side is None:
-        return {}
-    try:
-        with open(side, encoding="utf-8") as fh:
-            meta = json.load(fh)
-    except (OSError, ValueError) as e:
-        raise LogError(side, f"metadata is not valid JSON ({e})") from None
-    if not isinstance(meta, dict):
-        raise LogError(side, "metadata must be a JSON object")
-    return meta
+    # Metadata (noise levels, terrain) beside the bag as BAG.meta.json, as for a table.
+    return Log(columns=_table(path, samples, rover), meta=read_sidecar(path.rstrip(os.sep)),
+               path=path, rover=rover)
 
 
 def read(path, topics: str | None = None, rover: str = "planar") -> Log:

@@ -27,6 +27,7 @@ __all__ = [
     "write_log",
     "sidecar_path",
     "find_sidecar",
+    "read_sidecar",
     "si_unit",
     "PLANAR_INPUTS",
     "PLANAR_OUTPUTS",
@@ -307,7 +308,9 @@ def _read_parquet(path: str) -> tuple[dict[str, np.ndarray], dict]:
     return _as_columns(path, named), meta
 
 
-def _read_sidecar(path: str) -> dict:
+def read_sidecar(path: str) -> dict:
+    """The metadata beside `path` (`find_sidecar`), {} if there is none; LogError if it is
+    not a JSON object."""
     side = find_sidecar(path)
     if side is None:
         return {}
@@ -422,7 +425,7 @@ def read_log(path, rover: str = "planar", *, schedule: bool = False) -> Log:
         columns = _read_npz(path)
     else:
         columns, meta = _read_parquet(path)
-    meta = {**meta, **_read_sidecar(path)}
+    meta = {**meta, **read_sidecar(path)}
     validate_columns(path, columns, meta, rover, schedule)
     return Log(columns=columns, meta=meta, path=path, rover=rover)
 
