@@ -33,31 +33,34 @@ def _simulate(tmp, name, sensors, duration=6):
 
 
 def _with_dropouts(path):
-    """The IMU and the front encoder silent for 0.25 s twice (a bus dropout)."""
+    """The IMU and the front encoder silent for 0.25 s twice (a bus dropout), and no
+    metadata: a field log states neither its noise levels nor its terrain. Returns the path
+    and the metadata the simulator wrote (the truth)."""
     lg = read_log(str(path))
     cols = dict(lg.columns)
     gap = ((lg.t > 1.6) & (lg.t < 1.85)) | ((lg.t > 4.1) & (lg.t < 4.35))
     for c in ("pitch_rate", "acc_x", "acc_z", "omega_f"):
         cols[c] = np.where(gap, np.nan, cols[c])
-    write_log(path, cols, lg.meta)
-    return path
+    write_log(path, cols, None)
+    return path, lg.meta
 
 
 @pytest.fixture(scope="module")
 def field_log(tmp_path_factory):
     sensors = {**FIELD, "pitch_rate": {**FIELD["pitch_rate"], "offset": OFFSET, "delay": DELAY}}
-    return _with_dropouts(_simulate(tmp_path_factory.mktemp("field"), "field", sensors))
+    return _with_dropouts(_simulate(tmp_path_factory.mktemp("field"), "field", sensors))[0]
 
 
 def _fit(path, tmp):
     out = tmp / (path.stem + ".json")
-    assert main(["identify", str(path), "--fit", ",".join(FIT), "--json", str(out),
-                 "--no-plots", "--quiet"]) == 0
+    assert main(["identify", str(path), "--terrain", TERRAIN, "--fit", ",".join(FIT),
+                 "--json", str(out), "--no-plots", "--quiet"]) == 0
     return json.loads(out.read_text())
 
 
 def test_a_field_log_is_read_with_its_rates_and_dropouts(field_log):
     lg = read_log(str(field_log))
+    assert lg.meta == {}
     taken = {c: int(np.isfinite(lg.columns[c]).sum()) for c in FIELD}
     n = len(lg.t)
     assert taken["x"] == pytest.approx(n / 10, abs=1)
@@ -65,8 +68,6 @@ def test_a_field_log_is_read_with_its_rates_and_dropouts(field_log):
     assert taken["omega_r"] == n
     assert n - 60 < taken["pitch_rate"] < n - 40  # two 0.25 s dropouts at 100 Hz
     assert not any(c in lg.columns for c in ("z", "pitch", "vx", "fx_f"))
-    assert lg.meta["truth"]["offset:pitch_rate"] == OFFSET
-    assert lg.meta["truth"]["delay:pitch_rate"] == DELAY
 
 
 def test_a_field_log_is_identified_with_the_gyro_bias_and_latency(field_log, tmp_path):
@@ -80,6 +81,7 @@ def test_a_field_log_is_identified_with_the_gyro_bias_and_latency(field_log, tmp
         lo, hi = par[n]["ci95"]
         assert lo <= v <= hi, (n, par[n])
         assert par[n]["identifiable"], n
+    assert not out["noise_known"]  # weighed by the noise read off the samples
     assert out["adequate"] and out["converged"], out["warnings"]
     # The bias and a physical parameter are estimated together: their correlation is there.
     names = out["correlation"]["names"]
@@ -92,7 +94,10 @@ def test_a_log_at_three_rates_with_gaps_fits_as_well_as_every_sample(field_log, 
     three-rate log's estimates agree with it within their intervals, and neither misses."""
     every = {c: {k: v for k, v in s.items() if k != "rate"} for c, s in FIELD.items()}
     every["pitch_rate"] = {**every["pitch_rate"], "offset": OFFSET, "delay": DELAY}
-    full = _fit(_simulate(tmp_path, "every", every), tmp_path)
+    every_path = _simulate(tmp_path, "every", every)
+    lg = read_log(str(every_path))
+    write_log(every_path, dict(lg.columns), None)  # no metadata, as the three-rate log
+    full = _fit(every_path, tmp_path)
     sparse = _fit(field_log, tmp_path)
     truth = {**TRUTH, "offset:pitch_rate": OFFSET, "delay:pitch_rate": DELAY}
     for n, v in truth.items():
