@@ -51,12 +51,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "says, else planar); four-wheel: the general-motion rover of "
                         "docs/model.md 9")
     p.add_argument("--fit", default=_FIT_DEFAULT,
-                   help="comma-separated parameters to fit, by docs/model.md symbol "
+                   help="comma-separated parameters to fit, by docs/model.md symbol, and "
+                        "sensor parameters: offset:CHANNEL (a bias), delay:CHANNEL (a latency "
+                        "[s]), k_t (motor constant of a log of currents) "
                         f"(default: {_FIT_DEFAULT}; four-wheel: "
                         f"{','.join(rovers_mod.FOUR_WHEEL.default_fit)})")
     p.add_argument("--preset", default="paper", help="parameter preset (default: paper)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="fix a parameter that is not fitted (repeatable)")
+                   help="fix a parameter that is not fitted, k_t included (repeatable)")
     p.add_argument("--init", action="append", default=[], metavar="NAME=VALUE",
                    help="start value of a fitted parameter (default: the preset's)")
     p.add_argument("--terrain", default="flat",

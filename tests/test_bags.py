@@ -1,5 +1,5 @@
-"""ROS 2 bags as logs: a bag written here with `rosbags` (JointState, Imu, Odometry and Float64
-topics) from a simulated field log reads back as that log, `convert` writes the same table,
+"""ROS bags as logs: a bag written here with `rosbags` (JointState, Imu, Odometry and Float64
+topics; ROS 2 sqlite3 and MCAP, ROS 1) from a simulated field log reads back as that log, `convert` writes the same table,
 a fit of the bag gives the CSV's estimates, and bad bags and maps exit 2 with one line."""
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from rover_jax.cli import main
 from rover_jax.logs import read_log
 
 pytest.importorskip("rosbags")
+from rosbags.rosbag1 import Writer as Writer1  # noqa: E402
 from rosbags.rosbag2 import StoragePlugin, Writer  # noqa: E402
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
 
@@ -32,21 +33,24 @@ def field_csv(tmp_path_factory):
     return read_log(str(path))
 
 
-def _write_bag(log, path, storage=StoragePlugin.SQLITE3, skip_topics=()):
-    ts = get_typestore(Stores.ROS2_HUMBLE)
+def _write_bag(log, path, storage=StoragePlugin.SQLITE3, skip_topics=(), ros1=False):
+    ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
     T = ts.types
     cols = log.columns
+    serialize = ts.serialize_ros1 if ros1 else ts.serialize_cdr
 
     def stamp(t):
         ns = int(round((T0 + t) * 1e9))
         return T["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9), ns
 
     def header(t):
-        return T["std_msgs/msg/Header"](stamp=stamp(t)[0], frame_id="base_link")
+        extra = {"seq": 0} if ros1 else {}  # a ROS 1 header counts its messages
+        return T["std_msgs/msg/Header"](stamp=stamp(t)[0], frame_id="base_link", **extra)
 
     vec = T["geometry_msgs/msg/Vector3"]
     cov = np.zeros(9)
-    with Writer(path, version=9, storage_plugin=storage) as w:
+    writer = Writer1(path) if ros1 else Writer(path, version=9, storage_plugin=storage)
+    with writer as w:
         conns = {name: w.add_connection(name, kind, typestore=ts) for name, kind in (
             ("/joint_states", "sensor_msgs/msg/JointState"), ("/imu", "sensor_msgs/msg/Imu"),
             ("/odom", "nav_msgs/msg/Odometry"), ("/suspension/front", "std_msgs/msg/Float64"),
@@ -54,7 +58,7 @@ def _write_bag(log, path, storage=StoragePlugin.SQLITE3, skip_topics=()):
 
         def put(topic, kind, msg, t):
             if topic in conns:
-                w.write(conns[topic], stamp(t)[1], ts.serialize_cdr(msg, kind))
+                w.write(conns[topic], stamp(t)[1], serialize(msg, kind))
 
         for k, t in enumerate(log.t):
             js = T["sensor_msgs/msg/JointState"](
@@ -115,6 +119,11 @@ def test_an_mcap_bag_reads_the_same(field_csv, tmp_path):
     path = _write_bag(field_csv, tmp_path / "mcap", storage=StoragePlugin.MCAP)
     mcap = next(path.glob("*.mcap"))
     _assert_same_table(read_bag(mcap), field_csv)
+
+
+def test_a_ros1_bag_reads_the_same(field_csv, tmp_path):
+    _assert_same_table(read_bag(_write_bag(field_csv, tmp_path / "run.bag", ros1=True)),
+                       field_csv)
 
 
 def test_convert_writes_the_table_and_it_round_trips(bag, field_csv, tmp_path):
