@@ -12,6 +12,12 @@ K_R, C_x, mu 3%, C_F, C_R 8%) with the truth inside its 95% interval, every para
 calls not identifiable has no tight interval, and it never says `converged` at residuals far
 above the noise (that is a failure whatever the estimates).
 
+With `--field` each case's run is recorded by field sensors instead (`simulate --sensors`):
+encoders, a gyro with a bias (+-0.02 rad/s) and a latency (0-40 ms), an accelerometer, the
+struts at 50 or 100 Hz, the arm encoder and x at 5 or 10 Hz, each with its own noise level;
+the fit adds `offset:pitch_rate,delay:pitch_rate`, and the tolerances are those of a field
+log: K_F, K_R, C_x 5%, mu 3%, C_F, C_R 10%, the bias 0.003 rad/s, the latency 5 ms.
+
     python benchmarks/identify_hard_cases.py --n 40 --out hard_cases.jsonl
 
 The seeds (default from 7000) are used for nothing else: the method is not tuned on them.
@@ -40,6 +46,32 @@ CHANNEL_SETS = {
     "wheels and struts": ("omega_f", "omega_r", "susp_f", "susp_r"),
 }
 INPUTS = ("t", "torque_f", "torque_r", "torque_arm")
+FIELD_TOLERANCE = dict(K_F=0.05, K_R=0.05, C_x=0.05, mu=0.03, C_F=0.10, C_R=0.10)
+# Absolute tolerances of the sensor parameters [rad/s, s].
+SENSOR_TOLERANCE = {"offset:pitch_rate": 0.003, "delay:pitch_rate": 0.005}
+FIELD_FIT = tuple(PRESET) + tuple(SENSOR_TOLERANCE)
+
+
+def draw_field_case(seed: int) -> dict:
+    """The case of `seed` (`draw_case`), recorded by field sensors drawn from the same seed."""
+    case = draw_case(seed)
+    rng = np.random.default_rng([seed, 1])
+    bias, latency = float(rng.uniform(-0.02, 0.02)), float(rng.uniform(0.0, 0.04))
+    case["sensors"] = {
+        "omega_f": {"noise": float(rng.uniform(0.02, 0.1))},
+        "omega_r": {"noise": float(rng.uniform(0.02, 0.1))},
+        "pitch_rate": {"noise": float(rng.uniform(0.001, 0.005)), "offset": bias,
+                       "delay": latency},
+        "acc_x": {"noise": float(rng.uniform(0.01, 0.05))},
+        "acc_z": {"noise": float(rng.uniform(0.01, 0.05))},
+        "susp_f": {"rate": float(rng.choice([50.0, 100.0])), "noise": float(rng.uniform(1e-4, 5e-4))},
+        "arm": {"noise": float(rng.uniform(5e-4, 2e-3))},
+        "x": {"rate": float(rng.choice([5.0, 10.0])), "noise": float(rng.uniform(0.005, 0.03))},
+    }
+    case["sensors"]["susp_r"] = dict(case["sensors"]["susp_f"])
+    case["truth"].update({"offset:pitch_rate": bias, "delay:pitch_rate": latency})
+    case["channels"] = "field"
+    return case
 
 
 def draw_case(seed: int) -> dict:
@@ -58,7 +90,7 @@ def make_log(case: dict, folder: str) -> tuple[str, str]:
     from rover_jax.logs import read_log, write_log
 
     terrain = f"iso8608:{case['ground']},{case['seed']}"
-    sets = ",".join(f"{k}={v}" for k, v in case["truth"].items())
+    sets = ",".join(f"{k}={v}" for k, v in case["truth"].items() if k in PRESET)
     program = os.path.join(folder, "program.csv")
     assert main(["simulate", "--excite", "--duration", str(case["duration"]), "--seed",
                  str(case["seed"]), "--terrain", terrain, "--set", sets, "--out", program,
@@ -71,11 +103,17 @@ def make_log(case: dict, folder: str) -> tuple[str, str]:
     scaled = os.path.join(folder, "scaled.csv")
     write_log(scaled, cols, {})
     full = os.path.join(folder, "full.csv")
+    if "sensors" in case:
+        spec = os.path.join(folder, "sensors.json")
+        with open(spec, "w") as fh:
+            json.dump(case["sensors"], fh)
+        recording = ["--sensors", spec]
+    else:
+        recording = ["--noise", str(case["noise"])]
     assert main(["simulate", "--inputs", scaled, "--terrain", terrain, "--set", sets,
-                 "--noise", str(case["noise"]), "--seed", str(case["seed"]), "--out", full,
-                 "--quiet"]) == 0
+                 *recording, "--seed", str(case["seed"]), "--out", full, "--quiet"]) == 0
     lg = read_log(full)
-    keep = CHANNEL_SETS[case["channels"]]
+    keep = CHANNEL_SETS.get(case["channels"])
     out_cols = {k: v for k, v in lg.columns.items()
                 if k in INPUTS or keep is None or k in keep}
     meta = {"terrain": terrain}
@@ -88,11 +126,18 @@ def make_log(case: dict, folder: str) -> tuple[str, str]:
 
 def judge_case(case: dict, fit: dict) -> tuple[bool, list[str]]:
     kinds = []
+    tolerance = FIELD_TOLERANCE if "sensors" in case else TOLERANCE
     for name, p in fit["parameters"].items():
         truth = case["truth"][name]
-        if p["identifiable"]:
+        if p["identifiable"] and name in SENSOR_TOLERANCE:
+            if abs(p["value"] - truth) > SENSOR_TOLERANCE[name]:
+                kinds.append(f"{name} off {p['value'] - truth:+.2g}")
+            lo, hi = p["ci95"]
+            if lo is None or not lo <= truth <= hi:
+                kinds.append(f"{name} interval misses")
+        elif p["identifiable"]:
             err = p["value"] / truth - 1.0
-            if abs(err) > TOLERANCE[name]:
+            if abs(err) > tolerance[name]:
                 kinds.append(f"{name} off {err:+.1%}")
             lo, hi = p["ci95"]
             if lo is None or not lo <= truth <= hi:
@@ -116,6 +161,8 @@ def main(argv=None) -> int:
                     help="these seeds instead of --n from --first-seed (a comparison of two "
                          "methods on cases already drawn)")
     ap.add_argument("--summary", action="store_true", help="only summarise --out")
+    ap.add_argument("--field", action="store_true",
+                    help="field sensors at their own rates, with a gyro bias and latency")
     args = ap.parse_args(argv)
     if args.summary:
         summary(args.out)
@@ -131,14 +178,15 @@ def main(argv=None) -> int:
     for seed in seeds:
         if seed in done:
             continue
-        case = draw_case(seed)
+        case = draw_field_case(seed) if args.field else draw_case(seed)
+        fit_list = ["--fit", ",".join(FIELD_FIT)] if args.field else []
         with tempfile.TemporaryDirectory() as d:
             t0 = time.perf_counter()
             try:
                 path, terrain = make_log(case, d)
                 out = os.path.join(d, "fit.json")
-                rc = cli(["identify", path, "--terrain", terrain, "--json", out, "--no-plots",
-                          "--quiet"])
+                rc = cli(["identify", path, "--terrain", terrain, *fit_list, "--json", out,
+                          "--no-plots", "--quiet"])
                 fit = json.load(open(out)) if rc == 0 else None
             except Exception as exc:  # a crash is a result of the benchmark, not its end
                 rc, fit = -1, None
@@ -181,19 +229,27 @@ def summary(path: str) -> None:
                     else k.split(" ", 1)[1] if " " in k else k)
             kinds[kind] = kinds.get(kind, 0) + 1
     print("failures by kind:", ", ".join(f"{k} {v}" for k, v in sorted(kinds.items())) or "none")
-    for cs in CHANNEL_SETS:
+    for cs in (*CHANNEL_SETS, "field"):
         sub = [r for r in recs if r["channels"] == cs]
         if sub:
             print(f"  {cs:<17} {sum(r['ok'] for r in sub)}/{len(sub)}, adequate "
                   f"{sum(bool(r['adequate']) for r in sub)}, converged "
                   f"{sum(bool(r['converged']) for r in sub)}")
     fitted = [r for r in recs if r["estimates"]]
-    within = sum(all(r["identifiable"][k] is False or abs(v / r["truth"][k] - 1) <= TOLERANCE[k]
-                     for k, v in r["estimates"].items()) for r in fitted)
-    print(f"every identifiable estimate within tolerance: {within}/{n}")
-    cover = {k: [0, 0] for k in TOLERANCE}
+
+    def within(r, k, v):
+        if k in SENSOR_TOLERANCE:
+            return abs(v - r["truth"][k]) <= SENSOR_TOLERANCE[k]
+        tolerance = FIELD_TOLERANCE if "sensors" in r else TOLERANCE
+        return abs(v / r["truth"][k] - 1) <= tolerance[k]
+
+    n_within = sum(all(r["identifiable"][k] is False or within(r, k, v)
+                       for k, v in r["estimates"].items()) for r in fitted)
+    print(f"every identifiable estimate within tolerance: {n_within}/{n}")
+    names = dict.fromkeys(k for r in fitted for k in r["estimates"])
+    cover = {k: [0, 0] for k in names}
     for r in fitted:
-        for k in TOLERANCE:
+        for k in r["estimates"]:
             if r["identifiable"][k]:
                 cover[k][1] += 1
                 cover[k][0] += not any(f == f"{k} interval misses" for f in r["failures"])
