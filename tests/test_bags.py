@@ -189,12 +189,14 @@ def test_a_bag_is_fitted_to_the_estimates_of_its_csv(bag, field_csv, tmp_path):
     fits = {}
     for name, path in (("bag", str(bag)), ("csv", field_csv.path)):
         out = tmp_path / f"{name}.json"
+        # No holdout: the log's one wheel burst (2.5 s) is what determines mu.
         assert main(["identify", path, "--terrain", "iso8608:C,5", "--fit", "K_F,C_x,mu",
-                     "--json", str(out), "--no-plots", "--quiet"]) == 0
+                     "--holdout", "0", "--json", str(out), "--no-plots", "--quiet"]) == 0
         fits[name] = json.loads(out.read_text())["parameters"]
     # The bag's times are its stamps (nanoseconds on a 0.1 ms grid), the CSV's the simulator's
     # floats: equal to 1e-9 s, so the two fits stop at the same point up to the optimiser's
     # tolerance, a small fraction of each estimate's std.
     for n in ("K_F", "C_x", "mu"):
         a, b = fits["bag"][n], fits["csv"][n]
+        assert a["identifiable"] and b["identifiable"], (n, a, b)
         assert abs(a["value"] - b["value"]) < 0.05 * b["std"], (n, a, b)
