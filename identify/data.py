@@ -50,9 +50,15 @@ class Segments:
     current: np.ndarray | None = None
 
 
+def _by_current(log: Log, rover: RoverID) -> list[bool]:
+    """Per input of the rover, whether the log gives it as a motor current (no torque column,
+    its current column present)."""
+    return [c not in log.columns and current_of(c) in log.columns for c in rover.inputs]
+
+
 def records_currents(log: Log, rover: RoverID) -> bool:
     """Whether the log gives a wheel motor's current in place of its torque."""
-    return any(c not in log.columns and current_of(c) in log.columns for c in rover.inputs)
+    return any(_by_current(log, rover))
 
 
 def check_logs(logs: list[Log], rover: RoverID) -> None:
@@ -91,7 +97,7 @@ def build_segments(logs: list[Log], terrains: list, segment_seconds: float, para
         guess = np.asarray(rover.guess_states(lg, starts, params, terrains[li]))
         # A torque the log does not have may be given by its motor current (k_t applied in
         # the model, identify/problem.py).
-        by_current = [c not in lg.columns and current_of(c) in lg.columns for c in rover.inputs]
+        by_current = _by_current(lg, rover)
         u_all = np.stack([lg.columns[current_of(c)] if cur else
                           lg.columns[c] if c in lg.columns else np.full(n, np.nan)
                           for c, cur in zip(rover.inputs, by_current)], axis=1)

@@ -208,6 +208,8 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     pm = rover.params
     fit = tuple(rover.default_fit if fit is None else fit)
     sensors.check_names(fit, rover)
+    check_motor_constant(any(records_currents(lg, rover) for lg in logs), fit, overrides or {},
+                         init or {})
     overrides = dict(overrides or {})
     k_t_fixed = overrides.pop(sensors.K_T, None)
     if any(sensors.is_sensor(k) for k in overrides):
@@ -216,7 +218,7 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     base = pm.preset(preset, overrides)
     init = dict(init or {})
     init_sensors = {k: float(init.pop(k)) for k in list(init)
-                    if sensors.is_sensor(k) or k == sensors.K_T}
+                    if not sensors.is_rover_parameter(k)}
     if any(k not in fit for k in init_sensors):
         raise ParameterError("--init gives " + ", ".join(k for k in init_sensors if k not in fit)
                              + ", which --fit does not fit")
@@ -280,9 +282,6 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
         sigma = np.array([sample_noise[c] for c in channels])
 
     k_t = init_sensors.get(sensors.K_T) if sensors.K_T in fit else k_t_fixed
-    check_motor_constant(any(records_currents(lg, rover) for lg in logs), fit,
-                         {**overrides, **({} if k_t_fixed is None else {sensors.K_T: k_t_fixed})},
-                         init_sensors)
     problem = Problem(seg, base, fit, sigma, substeps, scheme, k_t=k_t)
     P = problem.P
     N = problem.N

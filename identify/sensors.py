@@ -65,8 +65,8 @@ def motor_constant(names, ref_values, theta, fixed):
 
 
 def check_names(names, rover) -> None:
-    """ParameterError (one line) unless every name is a parameter of the rover or the offset
-    of a channel its model predicts, each named once."""
+    """ParameterError (one line) unless every name is a parameter of the rover, k_t (planar),
+    or the offset or delay of a channel its model predicts, each named once."""
     known = rover.params.PARAM_NAMES
     kind = "" if rover.name == "planar" else f"{rover.name} "
     for n in names:
@@ -91,7 +91,7 @@ def split_assignments(params_module, items) -> tuple[dict, dict]:
     for item in items or ():
         for part in str(item).split(","):
             name = part.split("=", 1)[0].strip()
-            if not (is_sensor(name) or name == K_T):
+            if is_rover_parameter(name):
                 physical.append(part)
                 continue
             try:
