@@ -110,7 +110,7 @@ def params_dict(params) -> dict[str, float]:
     """Plain floats from a rover_jax Params (or a mapping of the same names)."""
     if isinstance(params, dict):
         return {k: float(v) for k, v in params.items()}
-    from rover_jax.params import to_dict
+    from rover_jax.planar.params import to_dict
 
     return to_dict(params)
 

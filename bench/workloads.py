@@ -1,4 +1,4 @@
-"""The closed-loop workload `rover-jax bench` times (bench/cli.py): a batch of rovers, each
+"""The closed-loop workload `rover-jax bench` times (rover_jax/cli/bench.py): a batch of rovers, each
 with its own desired move, under the two-layer controller with the paper's gains."""
 
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from rover_jax.controller import (
+from rover_jax.planar.controller import (
     DEFAULT_T_MAX,
     ControllerConfig,
     closed_loop_rollout,
@@ -16,9 +16,9 @@ from rover_jax.controller import (
     tracking_loss,
 )
 from rover_jax.devices import per_device, shard_if_divisible
-from rover_jax.params import paper_params
-from rover_jax.rollout import initial_state
-from rover_jax.statics import static_equilibrium
+from rover_jax.planar.params import paper_params
+from rover_jax.planar import initial_state
+from rover_jax.planar.statics import static_equilibrium
 from rover_jax.terrain import flat as flat_terrain
 from rover_jax.trajectories import combine, constant, polynomial_move
 

@@ -252,10 +252,10 @@ def fit_logs_scipy(logs, jac: str = "sparse", max_seconds: float | None = None,
 
 def default_fit_kwargs() -> dict:
     """fit_logs keyword arguments of `rover-jax identify` with no options (from the
-    command line's own defaults, so they follow identify/cli.py)."""
-    from rover_jax import params as params_mod
+    command line's own defaults, so they follow rover_jax/cli/identify.py)."""
+    from rover_jax.planar import params as params_mod
 
-    from . import cli
+    from rover_jax.cli import identify as cli
 
     parser = argparse.ArgumentParser()
     cli.add_parser(parser.add_subparsers())
@@ -271,7 +271,7 @@ def example_log(seconds: float | None = None):
     """The example log shipped with the package, optionally only its first `seconds`."""
     from rover_jax.logs import Log, read_log
 
-    from .cli import example_log_path
+    from rover_jax.cli.identify import example_log_path
 
     log = read_log(example_log_path())
     if seconds is None:

@@ -1,7 +1,7 @@
 """Logs prepared for a fit: multiple-shooting segments as stacked arrays.
 
 Every log is cut into segments of `segment_samples` sample intervals. A segment starts from
-its own estimated state (the rover's `state_size` numbers, identify/rovers.py: for the planar
+its own estimated state (the rover's `state_size` numbers, rover_jax/planar/identification.py: for the planar
 rover q_b, q_b', wheel spin rates), replays the log's inputs with zero-order hold over each
 sample interval (`substeps` integrator steps per interval, so samples are compared at their
 own times, uniform or not) and is compared with the measurements at every sample it
@@ -20,8 +20,10 @@ import numpy as np
 from rover_jax import terrain as terrain_mod
 from rover_jax.logs import Log, LogError, current_of
 
-from . import rovers as rovers_mod
-from .rovers import RoverID
+from rover_jax import rovers
+from rover_jax.parameters import ParameterError
+from rover_jax.planar import PLANAR
+from rover_jax.rovers import RoverModel
 
 
 @dataclasses.dataclass
@@ -44,28 +46,28 @@ class Segments:
     channels: tuple[str, ...]
     terrains: list
     n_samples: int  # real (unpadded) measurement samples counted, all channels
-    rover: RoverID = rovers_mod.PLANAR
+    rover: RoverModel = PLANAR
     # (S, M) True where the segment's input column is a motor current (torque = k_t times
     # it), not a torque; None: every input is what the model takes.
     current: np.ndarray | None = None
 
 
-def _by_current(log: Log, rover: RoverID) -> list[bool]:
+def _by_current(log: Log, rover: RoverModel) -> list[bool]:
     """Per input of the rover, whether the log gives it as a motor current (no torque column,
     its current column present)."""
     return [c not in log.columns and current_of(c) in log.columns for c in rover.inputs]
 
 
-def records_currents(log: Log, rover: RoverID) -> bool:
+def records_currents(log: Log, rover: RoverModel) -> bool:
     """Whether the log gives a wheel motor's current in place of its torque."""
     return any(_by_current(log, rover))
 
 
-def check_logs(logs: list[Log], rover: RoverID) -> None:
+def check_logs(logs: list[Log], rover: RoverModel) -> None:
     """LogError (one line: file, column) unless every log has the rover's required inputs
     and at least one column the rover's model predicts."""
     for lg in logs:
-        for c in rover.required_inputs(lg.meta):
+        for c in rover.identification.required_inputs(lg.meta):
             if c not in lg.columns and current_of(c) not in lg.columns:
                 raise LogError(lg.path, f"required input column of the {rover.name} rover is "
                                         "missing", column=c)
@@ -76,7 +78,7 @@ def check_logs(logs: list[Log], rover: RoverID) -> None:
 
 def build_segments(logs: list[Log], terrains: list, segment_seconds: float, params,
                    channels: tuple[str, ...] | None = None,
-                   rover: RoverID = rovers_mod.PLANAR) -> Segments:
+                   rover: RoverModel = PLANAR) -> Segments:
     """Cut logs into equal-length segments of about `segment_seconds`; `params` (the first
     guess) serves the initial-state guesses."""
     present = [c for c in rover.outputs if any(c in lg.columns for lg in logs)]
@@ -94,7 +96,7 @@ def build_segments(logs: list[Log], terrains: list, segment_seconds: float, para
         K = n - 1
         n_seg = max(1, math.ceil(K / L))
         starts = np.arange(n_seg) * L
-        guess = np.asarray(rover.guess_states(lg, starts, params, terrains[li]))
+        guess = np.asarray(rover.identification.guess_states(lg, starts, params, terrains[li]))
         # A torque the log does not have may be given by its motor current (k_t applied in
         # the model, identify/problem.py).
         by_current = _by_current(lg, rover)
@@ -157,3 +159,16 @@ def terrain_for_log(log: Log, default_spec: str = "flat"):
     if isinstance(spec, dict):
         spec = spec.get("spec", default_spec)
     return terrain_mod.parse_terrain_spec(str(spec))
+
+
+def for_logs(logs) -> RoverModel:
+    """The rover that made the logs, from their metadata ("rover", as `rover-jax simulate`
+    writes it), else from the kind they were read as; planar when nothing says. Raises
+    ParameterError if the logs disagree."""
+    kinds = {str(lg.meta.get("rover") or getattr(lg, "rover", "planar")) for lg in logs}
+    models = {rovers.for_log_kind(k) for k in kinds} if kinds else {PLANAR}
+    if len(models) > 1:
+        names = ", ".join(sorted(m.name for m in models))
+        raise ParameterError(f"the logs come from different rovers ({names}); "
+                             "fit them separately or name one with --rover")
+    return models.pop()

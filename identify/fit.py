@@ -2,7 +2,7 @@
 
 Written once for every rover: what differs between the planar and the four-wheel rover
 (model, parameter names, segment state, initial-state guesses, continuity scales, input and
-measured columns, default --fit) is the rover's description in identify/rovers.py.
+measured columns, default --fit) is the rover's description in rover_jax/planar/identification.py.
 
 1. Cut every log into multiple-shooting segments whose initial states are unknowns too
    (so a poor parameter guess cannot make a long rollout diverge), guessed from the
@@ -31,21 +31,22 @@ import jax
 import numpy as np
 
 from rover_jax.logs import Log
-from rover_jax.params import ParameterError
+from rover_jax import rovers
+from rover_jax.parameters import ParameterError
+from rover_jax.planar import PLANAR
+from rover_jax.rovers import RoverModel
+from rover_jax.signals import autocorrelation, difference_noise, integrated_autocorrelation_time
 
-from . import rovers as rovers_mod
 from . import sensors
-from .data import build_segments, check_logs, records_currents, terrain_for_log
+from .data import build_segments, check_logs, for_logs, records_currents, terrain_for_log
 from .jacobian import gram, restrict, rmatvec, scale_rows
 from .problem import Problem
-from .rovers import RoverID
 from .segment_states import chain_from_previous, initial_states, segment_rms
-from .signals import autocorrelation, difference_noise, integrated_autocorrelation_time
 from .solvers import column_floor, huber_residuals, levenberg_marquardt, optax_then_lbfgs
 from .uncertainty import Uncertainty, gauss_newton_uncertainty
 from .verdict import Verdict, judge
 
-DEFAULT_FIT = rovers_mod.PLANAR.default_fit  # the four-wheel rover's: rovers.FOUR_WHEEL
+DEFAULT_FIT = PLANAR.identification.default_fit  # each rover has its own
 # Fitted parameters stay within this factor of their start values.
 _BOUND_FACTOR = 50.0
 # Levenberg-Marquardt iterations of the states-only fits: every segment at the start, the
@@ -182,12 +183,12 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
              max_iter: int = 40, holdout: float = 0.0, noise: dict | None = None,
              scheme: str = "imex", progress: Callable | None = None,
              stage: Callable | None = None,
-             chain_seconds: float = 4.0, rover: "str | RoverID | None" = None,
+             chain_seconds: float = 4.0, rover: "str | RoverModel | None" = None,
              channels: tuple[str, ...] | None = None,
              solver: Callable | None = None) -> FitResult:
     """Fit `fit` parameters to `logs`; every other parameter stays at preset + overrides.
 
-    rover: "planar", "four-wheel" (identify/rovers.py), or None: the rover the logs'
+    rover: "planar", "four-wheel" (each rover's identification.py), or None: the rover the logs'
     metadata names (planar if none). fit None: the rover's default list. channels: the
     measured columns compared (default: every column of the logs the rover's model predicts).
     progress(iteration, cost): after every Levenberg-Marquardt iteration; stage(text): when a
@@ -203,10 +204,10 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
                            "jax.config.update('jax_enable_x64', True) before fit_logs (the "
                            "multiple-shooting normal equations are too ill-conditioned for "
                            "float32)")
-    rover = rovers_mod.for_logs(logs) if rover is None else rovers_mod.get(rover)
+    rover = for_logs(logs) if rover is None else rovers.get(rover)
     check_logs(logs, rover)
-    pm = rover.params
-    fit = tuple(rover.default_fit if fit is None else fit)
+    pm = rover.parameters
+    fit = tuple(rover.identification.default_fit if fit is None else fit)
     sensors.check_names(fit, rover)
     check_motor_constant(any(records_currents(lg, rover) for lg in logs), fit, overrides or {},
                          init or {})
@@ -494,7 +495,7 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
 
 
 def _sample_noise(logs, channels) -> dict:
-    """Per channel, the noise level read off the samples (identify/signals.py), pooled over
+    """Per channel, the noise level read off the samples (rover_jax/signals.py), pooled over
     the logs by their sample counts; floored at 1e-9 of the channel's spread so a noise-free
     log still has finite weights."""
     out = {}

@@ -3,7 +3,7 @@
 Unknowns: theta = log(p / p_ref) for every fitted physical parameter (positivity by
 construction; the model never sees a negative stiffness), value / scale for a sensor's
 offset or delay (identify/sensors.py) and the N initial states of every segment (N =
-the rover's `state_size`, identify/rovers.py; 10 for both rovers).
+the rover's `state_size`, rover_jax/planar/identification.py; 10 for both rovers).
 Residuals: (model - measurement) / sigma for every counted sample and channel, and the
 continuity mismatch (next segment's start - this segment's end) / continuity scale.
 
@@ -30,7 +30,7 @@ from rover_jax.rollout import Inputs, rollout
 from . import sensors
 from .data import Segments
 from .jacobian import SegmentJacobian
-from .rovers import RoverID
+from rover_jax.rovers import RoverModel
 
 
 def _params(base, names, ref_values, theta):
@@ -53,7 +53,7 @@ def _segment_outputs(theta, states, ref_values, base, terrains, inputs, u_sample
         scale = (1.0 + current * (kt - 1.0))[:, None, :]
         inputs = Inputs(t=inputs.t, dt=inputs.dt, u=inputs.u * scale)
         u_sample = u_sample * scale
-    model = rover.rover
+    model = rover.fit_rollout()
     ref = model.reference(params)
     law = model.default_law()
 
@@ -63,15 +63,15 @@ def _segment_outputs(theta, states, ref_values, base, terrains, inputs, u_sample
         # were 30% of the Jacobian's program). Each sample is measured under its own log
         # row's command (the one held from that sample on), as the simulator writes a row:
         # the four-wheel tyre forces depend on the steering angle at that instant.
-        end, _, ends = rollout(params, terrain, rover.state_from_vector(x0), inp, law=law,
+        end, _, ends = rollout(params, terrain, rover.identification.state_from_vector(x0), inp, law=law,
                                substeps=substeps, scheme=scheme, record=_keep_state, ref=ref,
                                rover=model)
         states = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]),
-                                        rover.state_from_vector(x0), ends)
+                                        rover.identification.state_from_vector(x0), ends)
         rec = jax.vmap(lambda s, u: model.measurements(params, ref, terrain, law, u, s))(
             states, u_s)
         pred = jnp.stack([rec[c] for c in channels], -1)
-        return pred, rover.vector_from_state(end)
+        return pred, rover.identification.vector_from_state(end)
 
     # Each device rolls out its own segments (rover_jax.devices.per_device).
     segments = per_device(jax.vmap(one, in_axes=(None, None, 0, 0, 0, 0)),
@@ -135,9 +135,9 @@ class Problem:
         """k_t: the motor constant [N m/A] of logs that record currents: its start value
         when `k_t` is fitted, else its fixed value."""
         self.seg = segments
-        self.rover: RoverID = segments.rover
-        self.N = self.rover.state_size
-        self.continuity_scale = np.asarray(self.rover.continuity_scale, dtype=float)
+        self.rover: RoverModel = segments.rover
+        self.N = self.rover.identification.state_size
+        self.continuity_scale = np.asarray(self.rover.identification.continuity_scale, dtype=float)
         self.base = base
         self.names = tuple(fit_names)
         # Physical parameters are fitted in log space about their start values, offsets on

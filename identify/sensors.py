@@ -22,7 +22,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from rover_jax.params import ParameterError
+from rover_jax.logs import current_of
+from rover_jax.parameters import ParameterError
 
 OFFSET = "offset:"
 DELAY = "delay:"
@@ -67,15 +68,15 @@ def motor_constant(names, ref_values, theta, fixed):
 def check_names(names, rover) -> None:
     """ParameterError (one line) unless every name is a parameter of the rover, k_t (planar),
     or the offset or delay of a channel its model predicts, each named once."""
-    known = rover.params.PARAM_NAMES
-    kind = "" if rover.name == "planar" else f"{rover.name} "
+    known = rover.parameters.names
+    kind = rover.parameters.kind
     for n in names:
         if is_sensor(n):
             if channel_of(n) not in rover.outputs:
                 raise ParameterError(f"'{n}' in --fit: {channel_of(n)!r} is not a channel the "
                                      f"{rover.name} model predicts ({', '.join(rover.outputs)})")
         elif n == K_T:
-            if rover.name != "planar":
+            if not any(current_of(c) for c in rover.inputs):
                 raise ParameterError(f"k_t in --fit: the {rover.name} rover's logs give torques")
         elif n not in known:
             raise ParameterError(f"unknown {kind}parameter '{n}' in --fit (known: "
@@ -84,7 +85,7 @@ def check_names(names, rover) -> None:
         raise ParameterError("--fit lists a parameter twice")
 
 
-def split_assignments(params_module, items) -> tuple[dict, dict]:
+def split_assignments(parameters, items) -> tuple[dict, dict]:
     """NAME=VALUE items (--set, --init; each may hold several, comma-separated) as (physical
     parameters, sensor parameters and k_t) dicts."""
     sensor, physical = {}, []
@@ -100,7 +101,7 @@ def split_assignments(params_module, items) -> tuple[dict, dict]:
                 raise ParameterError(f"bad assignment '{part.strip()}' (expected NAME=VALUE)") from None
             if name == K_T and not sensor[name] > 0:
                 raise ParameterError(f"k_t must be positive, got {sensor[name]:g}")
-    return params_module.parse_assignments(physical), sensor
+    return parameters.parse_assignments(physical), sensor
 
 
 def apply(names, channels, scales, theta, pred, dt):

@@ -4,7 +4,7 @@ A least-squares optimum always exists; whether it means anything is a separate q
 answered here from the residuals, not from the optimiser:
 
 - level: each channel's residual RMS against its noise level, the one the log states or,
-  when it states none, the level read off the samples alone (identify/signals.py), never
+  when it states none, the level read off the samples alone (rover_jax/signals.py), never
   the residual RMS itself (a misfit would then be called noise);
 - structure: the lag-1 autocorrelation of each channel's residuals (white noise: about 0);
 - agreement: segments whose residuals stand out, and held-out segments that the parameters

@@ -6,7 +6,7 @@ times are hit exactly) and holds one command over `substeps` integrator steps (z
 hold). The command is either the interval's input row (open loop) or the output of a
 `policy` (a controller) evaluated once per interval from the state at its start. Inside the
 steps an actuator law turns the held command into torques at every stage (see
-`actuators.py`). Records (the log's measured channels by default) are taken at the end of
+each rover's `actuators.py`). Records (the log's measured channels by default) are taken at the end of
 every `record_every`-th interval.
 
 Reverse mode re-computes each interval from its starting state (`jax.checkpoint`), so the
@@ -14,10 +14,9 @@ memory of a gradient is one state per interval rather than every stage of every 
 the iterates the interval's loops converged to, which the recomputation reuses rather than
 re-running the loops (`_SAVE_SOLVED`).
 
-The same rollout serves every rover: a `Rover` names the step of each scheme, the reference
-its steps need (the planar static equilibrium), its measured channels, its initial state and
-its default actuator law. `PLANAR` is the default; `rover_jax.four_wheel.FOUR_WHEEL` is the
-general-motion rover.
+The same rollout serves every rover: a `rover_jax.rovers.RoverModel` names the step of each
+scheme, the reference its steps need (the planar static equilibrium), its measured channels
+and its default actuator law (`rover_jax.planar.PLANAR`, `rover_jax.four_wheel.FOUR_WHEEL`).
 """
 
 from __future__ import annotations
@@ -28,40 +27,10 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from . import model
-from ._newton import SOLVED
-from .actuators import OpenLoop
-from .integrators import FIRST_SAME_AS_LAST, ROLLED_STAGES, SCHEMES
-from .logs import PLANAR_INPUTS, PLANAR_OUTPUTS, PLANAR_SENSORS
-from .model import State, StaticRef
-from .params import Params
-from .statics import static_equilibrium
+from . import rovers
+from .newton import SOLVED
+from .rovers import RoverModel
 from .terrain import Terrain, prepare
-
-
-@dataclasses.dataclass(frozen=True)
-class Rover:
-    """What `rollout` needs to know about a rover model (static, hashable).
-
-    step(scheme) -> step(params, ref, terrain, law, command, state, dt, classic) -> state;
-    reference(params) -> ref (a pytree computed once per rollout); measurements(params, ref,
-    terrain, law, command, state, classic=False) -> dict of log channels; initial_state(params,
-    v0=0.0, dtype=None) -> state; default_law() -> the law used when none is given;
-    inputs / outputs: the log's input and measured column names.
-    first_same_as_last(scheme) -> (start, step_from) or None: a scheme whose steps hand their
-    last stage's evaluation to the next step (`integrators.FIRST_SAME_AS_LAST`); the rollout
-    then carries it, and hands it to a policy or record function that takes it (`uses_start`).
-    """
-
-    name: str
-    step: Callable
-    reference: Callable
-    measurements: Callable
-    initial_state: Callable
-    default_law: Callable
-    inputs: tuple = ()
-    outputs: tuple = ()
-    first_same_as_last: Callable = lambda scheme: None
 
 
 # Reverse mode re-runs an interval from its starting state but keeps the iterates its loops
@@ -89,85 +58,29 @@ def uniform_inputs(u, dt: float, t0: float = 0.0) -> Inputs:
     return Inputs(t=t0 + jnp.arange(K, dtype=u.dtype) * dt, dt=dt_arr, u=u)
 
 
-def initial_state(params: Params, v0=0.0, dtype=None) -> State:
-    """The static equilibrium (Z = theta = 0, arm at psi0), rolling forward at speed v0 without
-    slip (v0 = 0: at rest)."""
-    dtype = dtype or params.m0.dtype
-    v0 = jnp.asarray(v0, dtype=dtype)
-    zero = jnp.zeros((), dtype)
-    q = jnp.stack([zero, zero, zero, params.psi0.astype(dtype), zero, zero])
-    qd = jnp.stack([v0, zero, zero, zero, v0 / params.R_F, v0 / params.R_R])
-    return State(q=q, qd=qd)
-
-
-def measurements(params: Params, ref: StaticRef, terrain: Terrain, law, command, state: State,
-                 classic: bool = False, start=None) -> dict:
-    """The measured log channels of docs/interfaces.md for a state under a held command (start: the
-    integrator's evaluation at that state, `integrators.StepStart`, whose kinematics are then
-    reused)."""
-    kin = (model.kinematics(params, ref, terrain, state.q, state.qd) if start is None
-           else start.kin)
-    F = model.tyre_traction(params, kin, state.qd[4:], classic)
-    q, qd = state.q, state.qd
-    torques = law.wheel_torques(command, F)
-    tau_arm = law.arm_torque(command)
-    acc_x, acc_z = _accelerometer(params, ref, kin, q, F, torques, tau_arm,
-                                  None if start is None else start.Mf)
-    return {
-        "x": q[0], "z": q[1], "pitch": q[2], "arm": q[3],
-        "vx": qd[0], "vz": qd[1], "pitch_rate": qd[2], "arm_rate": qd[3],
-        "omega_f": qd[4], "omega_r": qd[5],
-        "susp_f": kin.compression[0], "susp_r": kin.compression[1],
-        "fx_f": F[0], "fx_r": F[1], "fz_f": kin.normal_load[0], "fz_r": kin.normal_load[1],
-        "torque_f": torques[0], "torque_r": torques[1],
-        "torque_arm": tau_arm,
-        "acc_x": acc_x, "acc_z": acc_z,
-    }
-
-
-measurements.uses_start = True
-
-
-def _accelerometer(params: Params, ref: StaticRef, kin, q, traction, torques, tau_arm, Mf=None):
-    """(acc_x, acc_z): the specific force at the chassis CoM (its acceleration minus gravity)
-    along the chassis and normal to it (docs/interfaces.md, Sensor channels). The CoM's
-    acceleration is the model's own X'', Z'' at this state under this command (the
-    equations of motion, not a difference of samples), so the reading at rest on level ground
-    is g cos(theta0) along z and g sin(theta0) along x. Mf: the factored mass matrix when the
-    step has it (`integrators.StepStart`)."""
-    if Mf is None:
-        qbdd = model.body_acceleration(params, kin, traction, torques, tau_arm)
-    else:
-        rhs = (model.generalized_forces(params, kin, traction, torques, tau_arm)
-               - model.bias_forces(params, kin))
-        qbdd = model.spd_solve4(Mf, rhs)
-    ax, az = qbdd[0], qbdd[1] + params.g
-    a = ref.theta0 + q[2]
-    c, s = jnp.cos(a), jnp.sin(a)
-    return ax * c + az * s, -ax * s + az * c
-
-
-def rollout(params: Params, terrain: Terrain, state0: State, inputs: Inputs, *,
+def rollout(params, terrain: Terrain, state0, inputs: Inputs, *,
             law=None, policy: Callable | None = None, policy_state=None, substeps: int = 1,
-            scheme: str = "imex", record: Callable | None = measurements,
+            scheme: str = "imex", record: Callable | str | None = "measurements",
             record_every: int = 1, checkpoint: bool = True, classic: bool = False,
-            ref: StaticRef | None = None, rover: Rover | None = None):
+            ref=None, rover: RoverModel | None = None):
     """Integrate K control intervals. Returns (final_state, final_policy_state, records).
 
-    rover: the model (`PLANAR` by default); the default `record` is its measurements.
+    rover: the model (`rover_jax.rovers.RoverModel`; by default the registered one whose
+    parameters `params` are); record "measurements" (the default) records its measured
+    channels, None nothing.
 
     policy(params, ref, terrain, state, t, u, policy_state) -> (command, policy_state) is
     called once per interval; without one the command is the interval's input row u[k].
     records is a pytree with leading axis K // record_every (None if record is None).
     """
-    rover = PLANAR if rover is None else rover
+    rover = rovers.for_params(params) if rover is None else rover
     # Every step reads the terrain at each wheel several times: build its coefficient table
     # once for the whole rollout.
     terrain = prepare(terrain)
     law = rover.default_law() if law is None else law
     step = rover.step(scheme)
     ref = rover.reference(params) if ref is None else ref
-    if record is measurements:
+    if isinstance(record, str) and record == "measurements":
         record = rover.measurements
     K = inputs.t.shape[0]
     if K % record_every:
@@ -264,7 +177,7 @@ def _uses_start(fn) -> bool:
     return bool(getattr(fn, "uses_start", False))
 
 
-def _first_same_as_last(rover: Rover, scheme: str, step, params, ref, terrain, state0):
+def _first_same_as_last(rover: RoverModel, scheme: str, step, params, ref, terrain, state0):
     """(step_from, start0): the rover's step in its first-same-as-last form and the start
     evaluation of the initial state, or for a scheme without that form the plain step wrapped
     to carry nothing (None).
@@ -281,14 +194,3 @@ def _first_same_as_last(rover: Rover, scheme: str, step, params, ref, terrain, s
         return step_from, None
     start_fn, step_from = fsal
     return step_from, start_fn(params, ref, terrain, state0)
-
-
-PLANAR = Rover(name="planar", step=SCHEMES.__getitem__, reference=static_equilibrium,
-               measurements=measurements, initial_state=initial_state, default_law=OpenLoop,
-               inputs=PLANAR_INPUTS, outputs=PLANAR_OUTPUTS + PLANAR_SENSORS,
-               first_same_as_last=FIRST_SAME_AS_LAST.get)
-# The planar rover with the IMEX step's stages 2-3 lowered as a loop: the same numbers to
-# rounding (XLA fuses the loop otherwise; 1e-13 relative over 300 steps in float64), faster to
-# compile and to run under the identification's forward-mode Jacobians
-# (`integrators._UNROLL_STAGES`).
-PLANAR_ROLLED = dataclasses.replace(PLANAR, first_same_as_last=ROLLED_STAGES.get)

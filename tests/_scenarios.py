@@ -13,7 +13,7 @@ import numpy as np
 
 import rover_jax
 from rover_jax import terrain as terrain_lib
-from rover_jax.integrators import SCHEMES
+from rover_jax.planar.integrators import SCHEMES
 
 P = rover_jax.paper_params()
 REF = rover_jax.static_equilibrium(P)

@@ -1,4 +1,4 @@
-"""Force allocation of the four-wheel rover (rover_jax.allocation): exact when feasible,
+"""Force allocation of the four-wheel rover (rover_jax.four_wheel.allocation): exact when feasible,
 friction circles respected and the best achievable residual when not, gradients."""
 
 import jax
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize, root
 
-from rover_jax import allocation as AL
+from rover_jax.four_wheel import allocation as AL
 
 # Paper-preset geometry (L_F = L_B = 1 m, W_L = W_R = 0.6 m), wheel order fl, fr, rl, rr, and
 # friction limits a little uneven so that the weights matter.

@@ -233,7 +233,7 @@ def test_every_bad_input_error_is_an_input_error():
     from rover_jax.errors import InputError, UsageError
     from rover_jax.extras import MissingExtra
     from rover_jax.logs import LogError
-    from rover_jax.params import ParameterError
+    from rover_jax.planar.params import ParameterError
     from rover_jax.terrain import TerrainSpecError, parse_terrain_spec
 
     for kind in (UsageError, ParameterError, LogError, TerrainSpecError, MissingExtra):

@@ -11,10 +11,10 @@ import pytest
 from jax.scipy.linalg import expm
 
 from rover_jax import initial_state, paper_params, static_equilibrium
-from rover_jax import controller as C
+from rover_jax.planar import controller as C
 from rover_jax import terrain as T
 from rover_jax import trajectories as TR
-from rover_jax.model import State
+from rover_jax.planar.model import State
 
 PARAMS = paper_params()
 REF = static_equilibrium(PARAMS)

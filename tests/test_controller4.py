@@ -1,4 +1,4 @@
-"""The four-wheel two-layer controller (rover_jax.four_wheel_control): error dynamics of
+"""The four-wheel two-layer controller (rover_jax.four_wheel.controller): error dynamics of
 layer 1 with the allocation on the rigid body, tracking on the four-wheel model, steering
 laws, gradients of a tracking loss w.r.t. the gains."""
 
@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from rover_jax import allocation as AL
+from rover_jax.four_wheel import allocation as AL
 from rover_jax import four_wheel as FW
-from rover_jax import four_wheel_control as FC
+from rover_jax.four_wheel import controller as FC
 from rover_jax import terrain
 from rover_jax import trajectories as TR
-from rover_jax.controller import Gains
+from rover_jax.planar.controller import Gains
 
 P = FW.paper_four_wheel_params()
 FLAT = terrain.flat()

@@ -391,7 +391,7 @@ def test_cornering_log_identifies_C_y():
     C_x 30% and mu 20% high: noise-free, all three come back to 1e-6 (identifiability and
     the Jacobian); with 1% sensor noise on every channel, segment starts included, C_y comes
     back within 5% (the planar rover has no lateral dynamics, so it cannot)."""
-    from rover_jax.four_wheel.simulate import excitation
+    from rover_jax.cli.simulate_four_wheel import excitation
 
     rate, dt, D, seg = 100.0, 2e-3, 4.0, 50
     t = np.arange(int(D * rate)) / rate

@@ -22,7 +22,7 @@ from rover_jax.cli import main
 from rover_jax.four_wheel import WHEELS
 from rover_jax.logs import read_log, write_log
 
-from identify import rovers
+from rover_jax.four_wheel import FOUR_WHEEL
 from identify.fit import fit_logs
 
 # The four-wheel preset (C_x 1.5e4, C_y 1e4, mu 0.9), the first guess, is 32%, 33% and 38%
@@ -57,7 +57,7 @@ def motion_log(tmp_path_factory):
 
 
 def test_preset_is_30_to_50_percent_off():
-    assert rovers.FOUR_WHEEL.default_fit == ("C_x", "C_y", "mu")
+    assert FOUR_WHEEL.identification.default_fit == ("C_x", "C_y", "mu")
     for k, v in TRUTH.items():
         assert 0.3 <= abs(PRESET[k] / v - 1.0) <= 0.5, k
 
@@ -94,10 +94,10 @@ def test_model_reproduces_every_channel_of_a_noise_free_log(tmp_path):
     from identify.data import build_segments, terrain_for_log
     from identify.problem import Problem
 
-    params = rovers.FOUR_WHEEL.params.preset("paper", TRUTH)
-    seg = build_segments([log], [terrain_for_log(log)], 0.5, params, rover=rovers.FOUR_WHEEL)
+    params = FOUR_WHEEL.parameters.preset("paper", TRUTH)
+    seg = build_segments([log], [terrain_for_log(log)], 0.5, params, rover=FOUR_WHEEL)
     starts = np.arange(seg.t.shape[0]) * (seg.t.shape[1])
-    seg.state_guess = np.stack([log.columns[c][starts] for c in rovers.FOUR_WHEEL.state_names],
+    seg.state_guess = np.stack([log.columns[c][starts] for c in FOUR_WHEEL.identification.state_names],
                                axis=1)
     assert set(MOTION + FORCES) == set(seg.channels)
     prob = Problem(seg, params, ("C_y",), np.ones(len(seg.channels)), substeps=5)

@@ -114,13 +114,13 @@ def test_a_wrong_model_is_called_inadequate(clean):
 
 def test_without_a_position_the_struts_place_the_rover_on_the_terrain(clean):
     """Without x the integrated wheel speed runs ahead of a spinning rover; the struts matched
-    to the terrain (identify/registration.py) place it to a few centimetres once the wheels
+    to the terrain (rover_jax/planar/registration.py) place it to a few centimetres once the wheels
     have spun out (before that, on little relief, the wheel speeds are the better guess and
     the fit keeps that candidate)."""
-    from rover_jax import params as planar_params
+    from rover_jax.planar import params as planar_params
     from rover_jax.terrain import parse_terrain_spec
 
-    from identify.registration import register
+    from rover_jax.planar.registration import register
 
     noisy = _log(clean, 0.01, 6, False)
     noisy.columns.pop("x")
@@ -153,8 +153,8 @@ def test_a_segment_far_from_its_samples_starts_again_where_the_model_carries_the
     at_fit = segment_rms(pb, theta, fitted)
     v = 5
     states = fitted.copy()
-    states[v, pb.rover.state_names.index("x")] += 0.7
-    states[v, pb.rover.state_names.index("omega_f")] *= 1.0 / 3.0
+    states[v, pb.rover.identification.state_names.index("x")] += 0.7
+    states[v, pb.rover.identification.state_names.index("omega_f")] *= 1.0 / 3.0
     rms = segment_rms(pb, theta, states)
     assert rms[v] > 10.0 * at_fit[v]
     out, out_rms, evaluations, changed = chain_from_previous(pb, theta, states, rms, [2, v],

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from identify.signals import (autocorrelation, difference_noise,
+from rover_jax.signals import (autocorrelation, difference_noise,
                               integrated_autocorrelation_time, local_quadratic)
 from identify.verdict import judge
 

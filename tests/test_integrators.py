@@ -5,7 +5,6 @@ period."""
 from __future__ import annotations
 
 import dataclasses
-import importlib
 
 import jax
 import jax.numpy as jnp
@@ -13,10 +12,10 @@ import numpy as np
 import pytest
 
 import rover_jax
-from rover_jax import controller as C
-from rover_jax import integrators, model
+from rover_jax.planar import controller as C
+from rover_jax.planar import integrators, model
 from rover_jax import trajectories as T
-from rover_jax.actuators import ForceLoop, OpenLoop
+from rover_jax.planar.actuators import ForceLoop, OpenLoop
 
 from _scenarios import (FLAT, P, REF, SINE, arm_pd_policy, make_integrator, parabola,
                         state_vector)
@@ -192,12 +191,8 @@ def test_rk4_at_control_period_is_not_accurate(stiff_reference):
 # First same as last: a rollout carries each step's last-stage evaluation into the next step
 
 
-# The module, not the `rover_jax.rollout` function the package exports under that name.
-rollout_lib = importlib.import_module("rover_jax.rollout")
-
-
 def _without_first_same_as_last():
-    return dataclasses.replace(rollout_lib.PLANAR, first_same_as_last=lambda scheme: None)
+    return dataclasses.replace(rover_jax.PLANAR, first_same_as_last=lambda scheme: None)
 
 
 def test_step_hands_on_the_start_of_the_state_it_returns():
@@ -230,10 +225,8 @@ def test_rollout_with_carried_start_equals_the_plain_steps():
     x0 = C.task(kin0, state0.q, state0.qd)[0]
     traj = T.combine(T.constant(x0), T.polynomial_move(jnp.zeros(3), jnp.array([1.0, 0.0, 0.05]),
                                                        0.0, 1.0))
-    closed = [C.closed_loop_rollout(P, C.paper_gains(), FLAT, traj, 0.2, ref=REF)]
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(rollout_lib, "PLANAR", _without_first_same_as_last())
-        closed.append(C.closed_loop_rollout(P, C.paper_gains(), FLAT, traj, 0.2, ref=REF))
+    closed = [C.closed_loop_rollout(P, C.paper_gains(), FLAT, traj, 0.2, ref=REF, rover=rover)
+              for rover in (None, _without_first_same_as_last())]
     for a, b in ((runs[0], runs[1]), (closed[0], closed[1])):
         la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
         assert len(la) == len(lb) > 10
@@ -260,11 +253,10 @@ def test_rollout_evaluates_the_kinematics_twice_a_step(monkeypatch):
 
     def traced(rover_planar):
         calls.clear()
-        monkeypatch.setattr(rollout_lib, "PLANAR", rover_planar)
         jax.make_jaxpr(lambda p: C.closed_loop_rollout(p, C.paper_gains(), FLAT, traj, 0.01,
-                                                        ref=REF).records)(P)
+                                                        ref=REF, rover=rover_planar).records)(P)
         return len(calls)
 
-    planar, plain_planar = rollout_lib.PLANAR, _without_first_same_as_last()
+    planar, plain_planar = rover_jax.PLANAR, _without_first_same_as_last()
     assert traced(plain_planar) == 4
     assert traced(planar) == 2

@@ -1,4 +1,4 @@
-"""`rover_jax._newton.lockstep_while`: a while loop that vmap runs in lockstep over the batch."""
+"""`rover_jax.newton.lockstep_while`: a while loop that vmap runs in lockstep over the batch."""
 
 from __future__ import annotations
 
@@ -6,10 +6,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rover_jax import integrators, model
-from rover_jax._newton import lockstep_while
-from rover_jax.actuators import OpenLoop
-from rover_jax.rollout import initial_state
+from rover_jax.planar import integrators, model
+from rover_jax.newton import lockstep_while
+from rover_jax.planar.actuators import OpenLoop
+from rover_jax.planar import initial_state
 
 from _scenarios import P, REF, SINE, state_vector
 

@@ -7,9 +7,10 @@ import jax
 import jax.numpy as jnp
 
 from bench import numpy_ref as ref
-from rover_jax.params import paper_params, to_dict
-from rover_jax.rollout import initial_state, rollout, uniform_inputs
-from rover_jax.statics import static_equilibrium
+from rover_jax.planar.params import paper_params, to_dict
+from rover_jax.planar import initial_state
+from rover_jax.rollout import rollout, uniform_inputs
+from rover_jax.planar.statics import static_equilibrium
 from rover_jax.terrain import flat, sine
 
 

@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 import rover_jax
-from rover_jax import integrators, model, statics, tyre
+from rover_jax import tyre
+from rover_jax.planar import integrators, model, statics
 from rover_jax import terrain as terrain_lib
-from rover_jax.actuators import OpenLoop
+from rover_jax.planar.actuators import OpenLoop
 
 from _scenarios import FLAT, P, REF, SINE, smooth_torques
 

@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import rover_jax
-from rover_jax.actuators import OpenLoop
-from rover_jax.rollout import measurements
+from rover_jax.planar.actuators import OpenLoop
+from rover_jax.planar import measurements
 
 from _scenarios import FLAT, P, REF, parabola
 

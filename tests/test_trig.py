@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import rover_jax
-from rover_jax import model
+from rover_jax.planar import model
 from rover_jax.trig import cos_sin
 
 from _scenarios import P, REF, SINE

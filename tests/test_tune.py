@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rover_jax import controller as C
+from rover_jax.planar import controller as C
 from rover_jax import paper_params
 from rover_jax.cli import UsageError, main
 from tune import batch, gains_io, objective, scenarios, transforms

@@ -11,10 +11,12 @@ import json
 import numpy as np
 
 from rover_jax.cli import main
-from tune import batch, gains_io, montecarlo as MC, rovers, scenarios
+from rover_jax.four_wheel import FOUR_WHEEL
+from rover_jax.planar import PLANAR
+from tune import batch, gains_io, montecarlo as MC, scenarios
 
 batch.enable_compilation_cache()
-R = rovers.FOUR_WHEEL
+R = FOUR_WHEEL
 SC = scenarios.get_scenario("short", "four-wheel")
 
 
@@ -41,7 +43,7 @@ def test_tuning_lowers_the_held_out_objective(tmp_path):
 
 def test_planar_gains_file_is_refused_for_the_four_wheel_rover(tmp_path, capsys):
     planar = tmp_path / "planar.json"
-    gains_io.save_gains(str(planar), rovers.PLANAR.paper_gains())
+    gains_io.save_gains(str(planar), PLANAR.tuning.paper_gains())
     rc = main(["montecarlo", "--rover", "four-wheel", "--gains", str(planar), "--n", "4",
                "--out", str(tmp_path / "mc"), "--quiet"])
     err = capsys.readouterr().err.strip().splitlines()

@@ -19,13 +19,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rover_jax import controller as C
+from rover_jax.planar import controller as C
 from rover_jax.devices import batch_mesh, per_device, shard_batch
 # The one compilation cache, under the name the notebooks and tests call it by here.
 from rover_jax.devices import enable_compilation_cache  # noqa: F401
 
-from . import rovers
-from .objective import ObjectiveConfig, rollout_metrics
+from .objective import ObjectiveConfig, default_objective, rollout_metrics
 from .scenarios import Scenario
 
 DTYPE = jnp.float32
@@ -56,9 +55,10 @@ def one_rollout(scenario: Scenario, cfg: ObjectiveConfig | None, gains: C.Gains,
     """Metrics of one closed-loop rollout of the scenario's rover (and its task records x,
     x_d if keep_x); cfg None: the rover's default objective. The desired motion starts at
     the rover's own rest task, so a parameter sample starts without error."""
-    rover = rovers.get(scenario.rover)
-    res, T_max = rover.closed_loop(scenario, gains, params, terrain)
-    out = rollout_metrics(res, T_max, scenario.duration, cfg or rover.objective, rover.term_task)
+    tuning = scenario.rover.tuning
+    res, T_max = tuning.closed_loop(scenario, gains, params, terrain)
+    out = rollout_metrics(res, T_max, scenario.duration, cfg or default_objective(scenario.rover),
+                          tuning.term_task)
     if keep_x:
         out["x"], out["x_d"] = res.records["x"], res.records["x_d"]
     return out

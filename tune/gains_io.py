@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rover_jax.errors import UsageError
-from rover_jax.controller import Gains
+from rover_jax.planar.controller import Gains
 
 FORMAT = "rover_jax.gains/1"
 
@@ -63,10 +63,11 @@ def gains_from_dict(d: dict, dtype=None, where: str = "gains", wheels: int = 2) 
 
 def load_gains(path: str | None, dtype=None, rover=None) -> Gains:
     """Gains from a gains file; the paper's gains when path is None or "paper". rover: whose
-    gains (tune/rovers.py; default planar): the length of K_F and the paper gains."""
-    from . import rovers
+    gains (a `rover_jax.rovers.RoverModel` or its name; default planar): the length of K_F
+    and the paper gains."""
+    from rover_jax import rovers
 
-    rover = rovers.get(rover)
+    rover = rovers.get(rover).tuning
     if path is None or path == "paper":
         return rover.paper_gains(dtype)
     if not os.path.isfile(path):

@@ -30,19 +30,20 @@ import numpy as np
 
 from rover_jax.errors import UsageError
 
-from . import rovers
+from rover_jax import rovers
+
 from .batch import DTYPE, evaluate
 from .gains_io import gains_to_dict
-from .objective import ObjectiveConfig, summarize
+from .objective import ObjectiveConfig, default_objective, summarize
 from .scenarios import PARAM_STREAM, Scenario, terrain_batch
 
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
 
 
-def parse_vary(text: str | None, rover: "str | rovers.TuneRover | None" = None) -> dict:
+def parse_vary(text: str | None, rover: "str | rovers.RoverModel | None" = None) -> dict:
     """{name: (mode, lo, hi)} with mode 'abs' or 'rel' (names: the rover's parameters,
     default planar); raises UsageError."""
-    names = rovers.get(rover).params.PARAM_NAMES
+    names = rovers.get(rover).parameters.names
     out = {}
     for part in (text or "").split(","):
         part = part.strip()
@@ -70,7 +71,7 @@ def parse_vary(text: str | None, rover: "str | rovers.TuneRover | None" = None) 
 def sample_params(nominal, vary: dict, seed: int, indices, rover=None):
     """A batched parameter set (len(indices),) of the samples `indices` of stream `seed`
     (the rover's parameter pytree: Params, or FourWheelParams for rover "four-wheel")."""
-    pm = rovers.get(rover).params
+    pm = rovers.get(rover).parameters
     base = pm.to_dict(nominal)
     cols = {k: np.full(len(indices), v) for k, v in base.items()}
     for j, i in enumerate(indices):
@@ -82,16 +83,22 @@ def sample_params(nominal, vary: dict, seed: int, indices, rover=None):
     bad = [k for k in vary if np.any(cols[k] <= 0) and k != "psi0"]
     if bad:
         raise UsageError(f"--vary gives non-positive values of {', '.join(bad)}")
-    return type(nominal)(**{k: jnp.asarray(cols[k], DTYPE) for k in pm.PARAM_NAMES})
+    return type(nominal)(**{k: jnp.asarray(cols[k], DTYPE) for k in pm.names})
 
 
 def _settings(scenario, gains, nominal, vary, n, seed, chunk, cfg) -> dict:
     return {"n": int(n), "seed": int(seed), "chunk": int(chunk),
             "vary": {k: list(v) for k, v in sorted(vary.items())},
-            "scenario": json.loads(json.dumps(dataclasses.asdict(scenario))),
+            "scenario": _scenario_dict(scenario),
             "gains": {k: v for k, v in gains_to_dict(gains).items() if k != "meta"},
-            "params": rovers.get(scenario.rover).params.to_dict(nominal),
-            "objective": list(cfg or rovers.get(scenario.rover).objective)}
+            "params": scenario.rover.parameters.to_dict(nominal),
+            "objective": list(cfg or default_objective(scenario.rover))}
+
+
+def _scenario_dict(scenario) -> dict:
+    """The scenario's settings as JSON values, its rover by name."""
+    plain = dataclasses.asdict(dataclasses.replace(scenario, rover=None))
+    return json.loads(json.dumps({**plain, "rover": scenario.rover.name}))
 
 
 def _fingerprint(settings: dict) -> str:
@@ -169,9 +176,9 @@ def load(out_dir: str) -> dict:
 
 def analyse(data: dict, scenario: Scenario, level: float = 0.9) -> dict:
     """Summary: aggregates of every metric, failure counts, quantile bands of the task error."""
-    rover = rovers.get(scenario.rover)
-    TASK = rover.task
-    summary = summarize(data, level, rover.terms)
+    tuning = scenario.rover.tuning
+    TASK = tuning.task
+    summary = summarize(data, level, tuning.terms)
     ok = ~data["failed"]
     err = data["x_d"] - data["x"]  # (n, K, 3)
     t = (np.arange(err.shape[1]) + 1) * scenario.record_every * scenario.dt

@@ -45,11 +45,17 @@ class ObjectiveConfig(NamedTuple):
     failure_penalty: float = 1e4
 
 
+def default_objective(rover) -> ObjectiveConfig:
+    """A rover model's own objective: its error scales and weights (`rovers.Tuning`)."""
+    return ObjectiveConfig(scales=tuple(rover.tuning.objective_scales),
+                           weights=tuple(rover.tuning.objective_weights))
+
+
 def rollout_metrics(result, T_max, duration: float, cfg: ObjectiveConfig = ObjectiveConfig(),
                     task: tuple[str, str, str] = ("X", "theta", "z")):
     """Scalars of one ClosedLoopResult (records on): objective J, its terms (the error
     terms named e_<task coordinate>), e_rms (3,), max |e| (3,), min normal load, saturated
-    periods, lifted (bool), failed (bool). Works for either rover's result (tune/rovers.py);
+    periods, lifted (bool), failed (bool). Works for either rover's result (its `rovers.Tuning`);
     a rover without an arm records no tau_arm."""
     st, rec = result.stats, result.records
     dtype = st.sq_error.dtype

@@ -15,12 +15,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rover_jax import controller as C
+from rover_jax.planar import controller as C
+from rover_jax import rovers
 from rover_jax import terrain as T
 from rover_jax import trajectories as TR
-from rover_jax.params import Params
-from rover_jax.rollout import initial_state
-from rover_jax.statics import static_equilibrium
+from rover_jax.planar.params import Params
+from rover_jax.four_wheel import FOUR_WHEEL
+from rover_jax.planar import PLANAR
+from rover_jax.planar.statics import initial_state, static_equilibrium
+from rover_jax.rovers import RoverModel
 
 # 30 m of ground from x = -10 m (601 points): the rover moves at most a few metres, and a
 # short grid keeps a batch of 10^4 terrains at 5 MB.
@@ -95,7 +98,7 @@ class Scenario:
     (lift-off, effort and the Monte Carlo bands are read from them)."""
 
     name: str = "short"
-    rover: str = "planar"  # tune/rovers.py
+    rover: RoverModel = PLANAR
     duration: float = 2.0
     dt: float = 1e-3
     move_X: float = 0.3
@@ -127,7 +130,7 @@ class Scenario:
 class FourWheelScenario:
     """The four-wheel rover (docs/model.md 9) from rest at the origin: quintic moves of X by
     move_X and Y by move_Y [m] over [t0, t0 + move_time] with yaw held at 0 (path "crab", the
-    paper's Figs 14-15 manoeuvre scaled), or along `rover_jax.four_wheel_control.quarter_turn`
+    paper's Figs 14-15 manoeuvre scaled), or along `rover_jax.four_wheel.controller.quarter_turn`
     (path "turn": straight, 90-degree left turn of minimum radius turn_radius, straight; yaw
     follows the path). The ground is flat (the model moves in the plane); the terrain
     distribution varies its friction scale. substeps: integrator steps per 1 ms control
@@ -135,7 +138,7 @@ class FourWheelScenario:
     1 and 8 substeps give the same peak torques and rms task errors within 0.2%)."""
 
     name: str = "short"
-    rover: str = "four-wheel"
+    rover: RoverModel = FOUR_WHEEL
     path: str = "crab"
     duration: float = 2.0
     dt: float = 1e-3
@@ -154,7 +157,7 @@ class FourWheelScenario:
         return int(round(self.duration / self.dt))
 
     def trajectory(self, params, dtype=jnp.float32) -> TR.Trajectory:
-        from rover_jax import four_wheel_control as FC
+        from rover_jax.four_wheel import controller as FC
 
         if self.path == "crab":
             return FC.crab_manoeuvre(self.move_X, self.move_Y, self.t0, self.move_time, dtype)
@@ -184,9 +187,15 @@ SCENARIOS = {
 }
 
 
-def get_scenario(name: str, rover: str = "planar", **overrides):
-    table = FOUR_WHEEL_SCENARIOS if rover in ("four-wheel", "four_wheel") else SCENARIOS
+# The named scenarios of each rover model.
+_TABLES = {PLANAR.name: SCENARIOS, FOUR_WHEEL.name: FOUR_WHEEL_SCENARIOS}
+
+
+def get_scenario(name: str, rover: "str | RoverModel" = "planar", **overrides):
+    """The scenario `name` of a rover (a model or its name), with `overrides` of its fields."""
+    model = rovers.get(rover)
+    table = _TABLES[model.name]
     if name not in table:
-        raise KeyError(f"unknown {rover} scenario '{name}' (known: {', '.join(table)})")
+        raise KeyError(f"unknown {model.name} scenario '{name}' (known: {', '.join(table)})")
     changes = {k: v for k, v in overrides.items() if v is not None}
     return dataclasses.replace(table[name], **changes)

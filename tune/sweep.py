@@ -16,16 +16,19 @@ import jax.numpy as jnp
 import numpy as np
 
 from rover_jax.errors import UsageError
-from rover_jax.controller import Gains
+from rover_jax.planar.controller import Gains
 
-from . import rovers
+from rover_jax import rovers
+from rover_jax.four_wheel import FOUR_WHEEL
+from rover_jax.planar import PLANAR
+
 from .batch import broadcast, cast, evaluate
 from .objective import ObjectiveConfig
 
 GAINS = ("M_des", "K_d", "K_p", "K_F")
 
 
-def _coordinates(rover: rovers.TuneRover) -> dict:
+def _coordinates(rover: rovers.Tuning) -> dict:
     """Axis coordinate names: the rover's task coordinates (and their short names in the
     objective terms: z for z_ee) and wheels (front, rear / fl, fr, rl, rr); both or all:
     every wheel's K_F."""
@@ -36,7 +39,7 @@ def _coordinates(rover: rovers.TuneRover) -> dict:
 
 def coordinate_names(rover=None, gain: str = "K_p") -> list[str]:
     """The COORD names an axis of `gain` takes for `rover` (besides an index)."""
-    rover = rovers.get(rover)
+    rover = rovers.get(rover).tuning
     if gain == "K_F":
         return list(rover.wheels) + ["both" if len(rover.wheels) == 2 else "all"]
     return list(dict.fromkeys(rover.task + rover.term_task))
@@ -48,9 +51,9 @@ def _axis_help() -> str:
 
     return ("An axis is NAME:COORD=LO:HI:N, N values from LO to HI (geometric, or --linear): "
             "NAME one of M_des, K_d, K_p with COORD the task coordinate of its diagonal entry "
-            f"({names(rovers.PLANAR, 'K_p')}; four-wheel {names(rovers.FOUR_WHEEL, 'K_p')}; "
-            f"or its index 0-2), or K_F with COORD a wheel ({names(rovers.PLANAR, 'K_F')}; "
-            f"four-wheel {names(rovers.FOUR_WHEEL, 'K_F')}; or its index). "
+            f"({names(PLANAR, 'K_p')}; four-wheel {names(FOUR_WHEEL, 'K_p')}; "
+            f"or its index 0-2), or K_F with COORD a wheel ({names(PLANAR, 'K_F')}; "
+            f"four-wheel {names(FOUR_WHEEL, 'K_F')}; or its index). "
             "Example: K_p:X=50:2000:6.")
 
 
@@ -68,7 +71,8 @@ class Axis(NamedTuple):
 
 
 def parse_axis(text: str, linear: bool = False, rover=None) -> Axis:
-    rover = rovers.get(rover)
+    model = rovers.get(rover)
+    rover = model.tuning
     coords, n_wheels = _coordinates(rover), len(rover.wheels)
     try:
         head, rng = text.split("=", 1)
@@ -87,7 +91,7 @@ def parse_axis(text: str, linear: bool = False, rover=None) -> Axis:
             c = int(coord)
         except ValueError:
             raise UsageError(f"sweep axis '{text}': unknown coordinate '{coord}' for {name} "
-                             f"(known: {', '.join(coordinate_names(rover, name))}, or an "
+                             f"(known: {', '.join(coordinate_names(model, name))}, or an "
                              "index)") from None
     if c >= (n_wheels if name == "K_F" else 3) or (c < 0 and name != "K_F"):
         raise UsageError(f"sweep axis '{text}': coordinate {coord} out of range")
@@ -137,7 +141,7 @@ def run_sweep(scenario, base: Gains, params, terrain, axes: list[Axis],
     out = {"axes": [{"gain": a.label, "values": a.values.tolist()} for a in axes],
            "mean_objective": J.mean(axis=1).reshape(shape),
            "failures": failed.sum(axis=1).reshape(shape), "terrains": n_t}
-    for k in rovers.get(scenario.rover).terms[:4]:
+    for k in scenario.rover.tuning.terms[:4]:
         v = np.where(failed, np.nan, per(m[k]))
         with np.errstate(all="ignore"):
             out[k] = np.nanmean(v, axis=1).reshape(shape)

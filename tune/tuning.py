@@ -21,8 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from rover_jax.controller import Gains
-from rover_jax.params import Params
+from rover_jax.planar.controller import Gains
+from rover_jax.planar.params import Params
 
 from . import transforms
 from .batch import batch_size, broadcast, cast, evaluate, one_rollout

@@ -21,9 +21,9 @@ API (wheel order fl, fr, rl, rr everywhere):
   `model.kinetic_energy`, `model.power_terms`, `model.wheel_velocities`.
 - command line: `rover-jax simulate --rover four-wheel` (`simulate.py`: --excite program,
   --torque T_FL,T_FR,T_RL,T_RR with --steer D_F,D_R, --inputs LOG replay) and
-  `rover-jax identify --rover four-wheel LOG` (identify/rovers.py).
+  `rover-jax identify --rover four-wheel LOG` (each rover's identification.py).
 
-- `rover-jax tune / sweep / montecarlo --rover four-wheel` (tune/rovers.py).
+- `rover-jax tune / sweep / montecarlo --rover four-wheel` (its `rovers.Tuning`).
 
 Not built: the suspension corner per wheel (z, pitch, roll, susp_* of the log schema) and
 non-flat terrain.
@@ -32,11 +32,10 @@ non-flat terrain.
 from .actuators import ForceLoop4 as ForceLoop4, OpenLoop4 as OpenLoop4
 from .integrators import SCHEMES as SCHEMES, imex_step as imex_step, rk4_step as rk4_step
 from .model import (WHEELS as WHEELS, FourWheelRef as FourWheelRef,
-                    FourWheelState as FourWheelState, kinetic_energy as kinetic_energy,
-                    reference as reference)
+                    FourWheelState as FourWheelState, kinetic_energy as kinetic_energy)
 from .params import (PARAM_NAMES as PARAM_NAMES, FourWheelParams as FourWheelParams,
                      paper_four_wheel_params as paper_four_wheel_params,
                      parse_assignments as parse_assignments, preset as preset)
 from .rover import (FOUR_WHEEL as FOUR_WHEEL, INPUTS as INPUTS, OUTPUTS as OUTPUTS,
-                    four_wheel_rover as four_wheel_rover, initial_state as initial_state,
-                    measurements as measurements)
+                    four_wheel_rover as four_wheel_rover, measurements as measurements)
+from .statics import initial_state as initial_state, reference as reference

@@ -1,6 +1,6 @@
 """Four-wheel actuator laws: a held command (8,) = (4 wheel channels, 4 steering angles).
 
-Same protocol as rover_jax/actuators.py (`wheel_torques(command, traction)`, evaluated at
+Same protocol as rover_jax/planar/actuators.py (`wheel_torques(command, traction)`, evaluated at
 every integrator stage) plus `steering(command)` -> (4,) [rad]. The implicit spin solve needs
 each torque to be a non-increasing function of its own wheel's traction; both laws are.
 Wheel order fl, fr, rl, rr.

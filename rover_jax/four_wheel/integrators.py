@@ -16,7 +16,7 @@ Each implicit stage solves, for x = (v (3), w (4)) = (X', Y', yaw', spin rates),
     v = v_b + h a(v, w),   w = w_b + h g(v, w),
 
 by Newton on v with the spins eliminated: for every trial v the spins are solved exactly,
-wheel by wheel, by the safeguarded scalar Newton of `rover_jax._newton` (bracket from
+wheel by wheel, by the safeguarded scalar Newton of `rover_jax.newton` (bracket from
 |F_x| <= mu F_z, the planar `solve_spin` idea with combined slip), and the step for v uses
 the Schur complement of the coupled 7x7 Jacobian, i.e. the exact Jacobian of the reduced
 residual. v is kept in its own bracket v_b +- h (sum mu F_z) / (m, m, I_z / r) (no tyre
@@ -34,13 +34,13 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from .._newton import safeguarded_newton
+from ..newton import safeguarded_newton
 from . import model
 from .model import FourWheelState
 
 _GAMMA = 1.0 - 2.0**-0.5
 _DELTA = 1.0 - 1.0 / (2.0 * _GAMMA)
-# Budgets of the spin solves (each stops once converged, `rover_jax._newton`): the first of
+# Budgets of the spin solves (each stops once converged, `rover_jax.newton`): the first of
 # a stage, and those after each body Newton step. A start on a saturated branch (a force
 # loop switching on at rest) needs up to about twenty bisections and Newton steps, since
 # the front tyre's linear zone is 1e-4 of the bracket; with 12 and 4 the solve stopped

@@ -87,10 +87,6 @@ def static_normal_loads(p: FourWheelParams):
     return p.m * p.g * long * lat
 
 
-def reference(p: FourWheelParams) -> FourWheelRef:
-    return FourWheelRef(normal_load=static_normal_loads(p))
-
-
 def _smooth_positive(x, eps=_LIFTOFF_EPS):
     return 0.5 * (x + jnp.sqrt(x * x + eps * eps))
 

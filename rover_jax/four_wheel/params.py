@@ -2,7 +2,7 @@
 
 The paper (section 5) simulates the general-motion rover "with the specifications of Table 1,
 without the arm" but gives none of the four-wheel quantities, so the preset `paper` derives
-them from the planar preset (rover_jax/params.py) and says where each comes from:
+them from the planar preset (rover_jax/planar/params.py) and says where each comes from:
 
 - m = m0 + 4 m_w = 600 + 40 = 640 kg: chassis and the four wheels (their translational mass
   rides with the body in the horizontal plane; the arm is left off as in the paper).
@@ -28,7 +28,7 @@ from typing import Mapping
 
 import jax
 
-from ..params import ParameterError, build, check_values, floats, parse_assignments_of
+from ..parameters import ParameterError as ParameterError, ParameterSet
 
 
 @jax.tree_util.register_dataclass
@@ -74,24 +74,23 @@ _PAPER = dict(
 PRESETS = {"paper": _PAPER}
 
 
+PARAMETERS = ParameterSet(
+    cls=FourWheelParams, positive=_POSITIVE, non_negative=_NON_NEGATIVE,
+    units={"m": "kg", "I_z": "kg m^2", "L_F": "m", "L_B": "m", "W_L": "m", "W_R": "m",
+           "h_cg": "m", "R_F": "m", "R_R": "m", "J_wF": "kg m^2", "J_wR": "kg m^2", "mu": "",
+           "C_x": "N", "C_y": "N/rad", "g": "m/s^2", "v_eps": "m/s", "tau_lt": "s"},
+    presets=PRESETS, kind="four-wheel ")
+
+
 def validate(values: Mapping[str, float]) -> None:
     """Raise ParameterError (one line) for a missing, non-finite, zero or negative value."""
-    check_values(values, PARAM_NAMES, _POSITIVE, _NON_NEGATIVE, "four-wheel ")
+    PARAMETERS.validate(values)
 
 
 def preset(name: str = "paper", overrides: Mapping[str, float] | None = None,
            dtype=None) -> FourWheelParams:
     """A validated four-wheel parameter set from a named preset and overrides by symbol."""
-    if name not in PRESETS:
-        raise ParameterError(f"unknown four-wheel preset '{name}' (known: {', '.join(PRESETS)})")
-    values = dict(PRESETS[name])
-    for key, v in dict(overrides or {}).items():
-        if key not in PARAM_NAMES:
-            raise ParameterError(f"unknown four-wheel parameter '{key}' "
-                                 f"(known: {', '.join(PARAM_NAMES)})")
-        values[key] = float(v)
-    validate(values)
-    return from_dict(values, dtype=dtype)
+    return PARAMETERS.preset(name, overrides, dtype)
 
 
 def paper_four_wheel_params(dtype=None, **overrides) -> FourWheelParams:
@@ -100,14 +99,14 @@ def paper_four_wheel_params(dtype=None, **overrides) -> FourWheelParams:
 
 
 def from_dict(values: Mapping[str, float], dtype=None) -> FourWheelParams:
-    return build(FourWheelParams, PARAM_NAMES, values, dtype)
+    return PARAMETERS.from_dict(values, dtype)
 
 
 def to_dict(params: FourWheelParams) -> dict[str, float]:
     """Plain floats (for JSON metadata); batched params are not accepted."""
-    return floats(params, PARAM_NAMES)
+    return PARAMETERS.to_dict(params)
 
 
 def parse_assignments(items) -> dict[str, float]:
     """`NAME=VALUE` strings (the `--set` option) into a dict, checking four-wheel names."""
-    return parse_assignments_of(items, PARAM_NAMES, "four-wheel ")
+    return PARAMETERS.parse_assignments(items)

@@ -35,13 +35,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import controller as C
-from .extras import figures_wanted, require
-from . import terrain as terrain_mod
-from . import trajectories as TR
-from .params import paper_params
-from .rollout import initial_state
-from .statics import static_equilibrium
+from ..planar import controller as C
+from ..extras import figures_wanted, require
+from .. import terrain as terrain_mod
+from .. import trajectories as TR
+from ..planar.params import paper_params
+from ..planar import initial_state
+from ..planar.statics import static_equilibrium
 
 TASK_NAMES = ("X", "theta", "z_ee")
 TASK_UNITS = ("m", "rad", "m")
@@ -217,7 +217,7 @@ FW_LAWS = ("slip", "paper")  # side-slip steering (default) and eq 70
 
 def four_wheel_trajectories(t_end: float = 12.0, knot_dt: float = 0.05):
     """{"crab", "turn"}: the desired motions of the module docstring, on shared knots."""
-    from . import four_wheel_control as FC
+    from ..four_wheel import controller as FC
 
     t = np.arange(0.0, t_end + 0.5 * knot_dt, knot_dt)
     crab = FC.crab_manoeuvre(3.0, 2.0, 0.5, 6.0)
@@ -230,8 +230,8 @@ def four_wheel_trajectories(t_end: float = 12.0, knot_dt: float = 0.05):
 def simulate_four_wheel(duration: float = 12.0, dt: float = 1e-3, record_every: int = 10):
     """Both manoeuvres under both steering laws (one vmapped run per law).
     Returns (params, {(scenario, law): (records, stats)})."""
-    from . import four_wheel as FW
-    from . import four_wheel_control as FC
+    from .. import four_wheel as FW
+    from ..four_wheel import controller as FC
 
     params = FW.paper_four_wheel_params()
     flat = terrain_mod.flat()
@@ -255,7 +255,7 @@ def simulate_four_wheel(duration: float = 12.0, dt: float = 1e-3, record_every: 
 def four_wheel_metrics(params, records, stats, dt: float) -> dict:
     """RMS / max / final error and 2% settling per task coordinate (as the planar metrics),
     peak torques and demands, saturation counts, allocation residual, steering."""
-    from . import four_wheel_control as FC
+    from ..four_wheel import controller as FC
 
     t = records["t"]
     e = records["x_d"] - records["x"]

@@ -15,7 +15,7 @@ import traceback
 
 # Every bad-input error of the library derives from InputError; main() prints it as one line
 # and exits with status 2. UsageError stays importable from here too.
-from .errors import InputError, UsageError  # noqa: F401
+from ..errors import InputError, UsageError  # noqa: F401
 
 # Commands whose work is a batch of rollouts (identify: its segments): they get one CPU
 # device per core (`rover_jax.devices`), asked for before JAX starts.
@@ -27,12 +27,12 @@ COMPILE_BOUND_COMMANDS = ("identify", "simulate", "reproduce")
 
 # Subcommand modules, in the order they appear in --help.
 SUBCOMMAND_MODULES = (
-    "rover_jax.simulate",
-    "rover_jax.convert",
-    "identify.cli",
-    "tune.cli",
-    "rover_jax.reproduce",
-    "bench.cli",
+    "rover_jax.cli.simulate",
+    "rover_jax.cli.convert",
+    "rover_jax.cli.identify",
+    "rover_jax.cli.tune",
+    "rover_jax.cli.reproduce",
+    "rover_jax.cli.bench",
 )
 
 
@@ -97,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Differentiable JAX simulator of a planar planetary rover: simulate, "
                     "identify, tune, benchmark.")
     try:
-        from . import __version__
+        from .. import __version__
         parser.add_argument("--version", action="version", version=f"rover-jax {__version__}")
     except ImportError:  # pragma: no cover
         pass
@@ -129,7 +129,7 @@ def main(argv=None) -> int:
     if run is None:
         parser.print_help(sys.stderr)
         return 2
-    from .devices import (chunk_size, enable_compilation_cache, expose_cpu_cores,
+    from ..devices import (chunk_size, enable_compilation_cache, expose_cpu_cores,
                           prefer_fast_compile)
 
     prefer_fast_compile(compile_bound=args.command in COMPILE_BOUND_COMMANDS)

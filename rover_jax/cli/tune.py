@@ -11,8 +11,9 @@ import time
 
 import numpy as np
 
-from rover_jax.errors import UsageError
-from rover_jax.extras import figures_wanted, require
+from .. import rovers
+from ..errors import UsageError
+from ..extras import figures_wanted, require
 
 
 def _common(p: argparse.ArgumentParser, gains: bool = True) -> None:
@@ -54,7 +55,7 @@ def add_parser(subparsers) -> None:
                    help="folder for table.txt, table.json and learning_curve.png (default: beside --out)")
     p.set_defaults(_run=run_tune)
 
-    from .sweep import AXIS_HELP
+    from tune.sweep import AXIS_HELP
 
     p = subparsers.add_parser("sweep", help="grid of one or two gains, one vmapped batch",
                               description="Evaluate a grid over one or two gain entries (every "
@@ -98,18 +99,18 @@ def run(args) -> int:
 
 
 def _setup(args):
-    from . import batch, rovers, scenarios
+    from tune import batch, scenarios
 
     if not args.no_cache:
         batch.enable_compilation_cache()
     rover = rovers.get(args.rover)
     try:
-        scenario = scenarios.get_scenario(args.scenario, rover.name, duration=args.duration)
+        scenario = scenarios.get_scenario(args.scenario, rover, duration=args.duration)
     except KeyError as err:
         raise UsageError(str(err.args[0])) from None
     if scenario.duration <= 0 or scenario.steps % scenario.record_every:
         raise UsageError(f"--duration must be a positive multiple of {scenario.record_every * scenario.dt} s")
-    params = rover.nominal(rover.params.parse_assignments(args.set), batch.DTYPE)
+    params = rover.nominal(rover.parameters.parse_assignments(args.set), batch.DTYPE)
     say = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     return scenario, params, say
 
@@ -142,8 +143,8 @@ def _positive(name, v):
 
 
 def run_tune(args) -> int:
-    from . import gains_io, report, rovers, scenarios, transforms
-    from .tuning import tune_gains
+    from tune import gains_io, report, scenarios, transforms
+    from tune.tuning import tune_gains
 
     scenario, params, say = _setup(args)
     for name in ("train", "val", "steps"):
@@ -165,7 +166,7 @@ def run_tune(args) -> int:
                      mode="full" if args.full else "diagonal", risk=args.risk, level=args.level,
                      progress=say)
     wall = time.perf_counter() - t0
-    terms = rovers.get(args.rover).terms
+    terms = rovers.get(args.rover).tuning.terms
     table, numbers = report.before_after_table(res.before, res.after, args.level,
                                                names=("initial" if args.init else "paper", "tuned"),
                                                terms=terms)
@@ -199,8 +200,8 @@ def run_tune(args) -> int:
 
 
 def run_sweep(args) -> int:
-    from . import gains_io, report, scenarios
-    from .sweep import parse_axis, run_sweep as sweep
+    from tune import gains_io, report, scenarios
+    from tune.sweep import parse_axis, run_sweep as sweep
 
     scenario, params, say = _setup(args)
     _positive("--terrains", args.terrains)
@@ -239,7 +240,7 @@ def run_sweep(args) -> int:
 
 
 def run_montecarlo(args) -> int:
-    from . import gains_io, montecarlo as MC, report, rovers
+    from tune import gains_io, montecarlo as MC, report
 
     scenario, params, say = _setup(args)
     _positive("--n", args.n)
@@ -267,7 +268,7 @@ def run_montecarlo(args) -> int:
     for name, e in s["e_rms"].items():
         if e:
             print(f"  rms error {name}: p50 {e['p50']:.3g}  p95 {e['p95']:.3g}")
-    rover = rovers.get(args.rover)
+    rover = rovers.get(args.rover).tuning
     written = []
     if draw and res["bands"]:
         written.append(os.path.join(args.out, "bands.png"))

@@ -23,16 +23,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .errors import UsageError
-from .extras import require
-from .logs import (LOG_FORMATS, PLANAR_INPUTS, PLANAR_OUTPUTS, PLANAR_SENSORS, read_log,
+from ..errors import UsageError
+from ..extras import require
+from ..logs import (LOG_FORMATS, PLANAR_INPUTS, PLANAR_OUTPUTS, PLANAR_SENSORS, read_log,
                    write_log)
-from .params import PARAM_NAMES, PRESETS, parse_assignments, preset, to_dict
-from .rollout import initial_state
+from ..planar.params import PARAM_NAMES, PRESETS, parse_assignments, preset, to_dict
+from ..planar import initial_state
 from .recording import (log_columns, log_metadata, plot_run, replay_schedule, run_with_progress,
                         uniform_schedule, write_json)
-from .sensors import load_sensors, motor_columns, sensor_columns
-from .terrain import TERRAIN_KINDS, parse_terrain_spec
+from ..sensors import load_sensors, motor_columns, sensor_columns
+from ..terrain import TERRAIN_KINDS, parse_terrain_spec
 
 # Arm PD servo about the reference angle (docs/model.md has no arm controller for open-loop runs):
 # tau_arm = tau_hold + K (psi_ref - psi) - D psi'. With the arm's inertia about its joint,
@@ -65,7 +65,7 @@ arm: the servo tracks psi0 + 0.25 sin(2 pi 0.3 t) + 0.12 sin(2 pi 1.1 t) rad, fa
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    from .four_wheel.simulate import EXCITE_HELP as FOUR_WHEEL_EXCITE_HELP
+    from .simulate_four_wheel import EXCITE_HELP as FOUR_WHEEL_EXCITE_HELP
 
     p = subparsers.add_parser(
         "simulate", help="run a scenario and write a log",
@@ -79,7 +79,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--rover", choices=("planar", "four-wheel"), default="planar",
                    help="rover model (default: planar; four-wheel: the general-motion rover of "
                         "docs/model.md 9, open-loop torques and steering, see "
-                        "rover_jax/four_wheel/simulate.py for its --excite program)")
+                        "rover_jax/simulate_four_wheel.py for its --excite program)")
     p.add_argument("--preset", default="paper", help=f"parameter preset, one of {', '.join(PRESETS)}")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override a parameter (repeatable or comma-separated); names: "
@@ -224,7 +224,7 @@ def run(args) -> int:
         raise UsageError(f"--noise must be a non-negative number, got {args.noise}")
     _check_output_paths(args)
     if getattr(args, "rover", "planar") == "four-wheel":
-        from .four_wheel.simulate import run_four_wheel
+        from .simulate_four_wheel import run_four_wheel
 
         if getattr(args, "sensors", None) is not None:
             raise UsageError("--sensors is for the planar rover")

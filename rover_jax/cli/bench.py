@@ -34,10 +34,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rover_jax.devices import per_device, shard_if_divisible
-from rover_jax.errors import UsageError
+from ..devices import per_device, shard_if_divisible
+from ..errors import UsageError
 
-from .workloads import closed_loop_workload
+from bench.workloads import closed_loop_workload
 
 DTYPES = ("float32", "float64")
 FULL = dict(batches=(1, 16, 256, 4096, 8192), steps=500, grad_batch=64, grad_steps=200,
@@ -84,27 +84,27 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def _params_batch(dtype, batch: int, seed: int = 0):
-    from rover_jax.params import PARAM_NAMES, preset, to_dict
+    from ..planar.params import PARAM_NAMES, preset, to_dict
 
     base = to_dict(preset("paper"))
     rng = np.random.default_rng(seed)
     cols = {k: np.full(batch, base[k]) for k in PARAM_NAMES}
     for k in ("K_F", "K_R", "C_F", "C_R", "mu", "C_x"):
         cols[k] = cols[k] * (1.0 + 0.1 * rng.uniform(-1.0, 1.0, batch))
-    from rover_jax.params import Params
+    from ..planar.params import Params
 
     return Params(**{k: jnp.asarray(v, dtype=dtype) for k, v in cols.items()})
 
 
 def _terrain(dtype):
-    from rover_jax.terrain import parse_terrain_spec
+    from ..terrain import parse_terrain_spec
 
     ter = parse_terrain_spec(TERRAIN)
     return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=dtype), ter)
 
 
 def _inputs(dtype, steps: int):
-    from rover_jax.rollout import uniform_inputs
+    from ..rollout import uniform_inputs
 
     t = np.arange(steps) * DT
     u = np.stack([5.0 + 3.0 * np.sin(2 * np.pi * 1.3 * t), 15.0 + 9.0 * np.sin(2 * np.pi * 0.7 * t),
@@ -113,7 +113,8 @@ def _inputs(dtype, steps: int):
 
 
 def _forward_fn(terrain):
-    from rover_jax.rollout import initial_state, rollout
+    from ..planar import initial_state
+    from ..rollout import rollout
 
     def one(params, inputs):
         state0 = initial_state(params, V0)
@@ -241,10 +242,10 @@ def measure_memory(dtype_name: str = "float64") -> dict:
 
 
 def measure_numpy(steps: int) -> float:
-    from rover_jax.params import preset, to_dict
-    from rover_jax.terrain import parse_terrain_spec
+    from ..planar.params import preset, to_dict
+    from ..terrain import parse_terrain_spec
 
-    from . import numpy_ref as ref
+    from bench import numpy_ref as ref
 
     p = to_dict(preset("paper"))
     terrain = ref.NpTerrain(parse_terrain_spec(TERRAIN))

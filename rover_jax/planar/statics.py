@@ -10,7 +10,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .model import StaticRef
+from .model import State, StaticRef
 from .params import Params
 
 _NEWTON_ITERATIONS = 12
@@ -61,3 +61,14 @@ def static_equilibrium(params: Params) -> StaticRef:
 def unloaded_height(params: Params):
     """CoM height of the level chassis with both springs at their natural length [m]."""
     return 0.5 * (params.R_F + params.l_nF + params.R_R + params.l_nR)
+
+
+def initial_state(params: Params, v0=0.0, dtype=None) -> State:
+    """The static equilibrium (Z = theta = 0, arm at psi0), rolling forward at speed v0 without
+    slip (v0 = 0: at rest)."""
+    dtype = dtype or params.m0.dtype
+    v0 = jnp.asarray(v0, dtype=dtype)
+    zero = jnp.zeros((), dtype)
+    q = jnp.stack([zero, zero, zero, params.psi0.astype(dtype), zero, zero])
+    qd = jnp.stack([v0, zero, zero, zero, v0 / params.R_F, v0 / params.R_R])
+    return State(q=q, qd=qd)

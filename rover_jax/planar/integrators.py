@@ -33,9 +33,9 @@ import jax.numpy as jnp
 from jax.ad_checkpoint import checkpoint_name
 
 from . import model
-from ._newton import SOLVED, lockstep_while
+from ..newton import SOLVED, lockstep_while
 from .model import State
-from .tyre import longitudinal_force
+from ..tyre import longitudinal_force
 
 _GAMMA = 1.0 - 2.0**-0.5
 _DELTA = 1.0 - 1.0 / (2.0 * _GAMMA)
@@ -332,7 +332,7 @@ SCHEMES: dict[str, Callable] = {"imex": imex_step, "rk4": rk4_step}
 # start, dt, classic) -> (state, start)).
 FIRST_SAME_AS_LAST: dict[str, tuple] = {"imex": (imex_start, imex_step_from)}
 # The same with stages 2-3 lowered as a loop: faster to compile and to run under forward-mode
-# Jacobians (`_UNROLL_STAGES`; `rollout.PLANAR_ROLLED`, which identification uses).
+# Jacobians (`_UNROLL_STAGES`; `planar.rover.PLANAR_ROLLED`, which identification uses).
 ROLLED_STAGES: dict[str, tuple] = {"imex": (imex_start, functools.partial(imex_step_from,
                                                                            unroll=1))}
 ORDER = {"imex": 2, "rk4": 4}

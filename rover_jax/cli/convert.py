@@ -5,9 +5,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .bags import read_bag
-from .errors import UsageError
-from .logs import LOG_FORMATS, write_log
+from .. import rovers
+from ..bags import read_bag
+from ..errors import UsageError
+from ..logs import LOG_FORMATS, write_log
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -30,7 +31,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def run(args) -> int:
     if not args.out.lower().endswith(LOG_FORMATS):
         raise UsageError(f"--out {args.out}: use one of {', '.join(LOG_FORMATS)}")
-    log = read_bag(args.bag, args.topics, "four_wheel" if args.rover == "four-wheel" else "planar")
+    log = read_bag(args.bag, args.topics, rovers.get(args.rover).log_kind)
     write_log(args.out, log.columns, log.meta or None)
     if not args.quiet:
         print(f"convert: {len(log.t)} rows, {log.t[-1]:g} s, columns "

@@ -9,14 +9,16 @@ from importlib import resources
 
 import numpy as np
 
-from rover_jax.extras import figures_wanted
-from rover_jax.bags import read
-from rover_jax.logs import find_sidecar
+from ..extras import figures_wanted
+from ..bags import read
+from .. import rovers
+from ..four_wheel import FOUR_WHEEL
+from ..logs import find_sidecar
+from ..planar import PLANAR
 
-from . import rovers as rovers_mod
-from . import sensors
-from .data import records_currents, terrain_for_log
-from .fit import check_motor_constant, fit_logs
+from identify import sensors
+from identify.data import records_currents, terrain_for_log
+from identify.fit import check_motor_constant, fit_logs
 
 
 def example_log_path() -> str:
@@ -30,7 +32,7 @@ class _RoverDefault(str):
     string default object as it is, so `is` tells the two apart)."""
 
 
-_FIT_DEFAULT = _RoverDefault(",".join(rovers_mod.PLANAR.default_fit))
+_FIT_DEFAULT = _RoverDefault(",".join(PLANAR.identification.default_fit))
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -55,7 +57,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "sensor parameters: offset:CHANNEL (a bias), delay:CHANNEL (a latency "
                         "[s]), k_t (motor constant of a log of currents) "
                         f"(default: {_FIT_DEFAULT}; four-wheel: "
-                        f"{','.join(rovers_mod.FOUR_WHEEL.default_fit)})")
+                        f"{','.join(FOUR_WHEEL.identification.default_fit)})")
     p.add_argument("--preset", default="paper", help="parameter preset (default: paper)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="fix a parameter that is not fitted, k_t included (repeatable)")
@@ -96,34 +98,37 @@ def _rover_in_metadata(path: str) -> str | None:
     return meta.get("rover") if isinstance(meta, dict) else None
 
 
-def _choose_rover(args, paths) -> rovers_mod.RoverID:
-    from rover_jax.errors import UsageError
+def _choose_rover(args, paths) -> rovers.RoverModel:
+    from ..errors import UsageError
 
     if args.rover is not None:
-        return rovers_mod.get(args.rover)
-    named = {rovers_mod.get(k).name for k in map(_rover_in_metadata, paths) if k}
+        return rovers.get(args.rover)
+    named = {rovers.for_log_kind(k).name for k in map(_rover_in_metadata, paths) if k}
     if len(named) > 1:
         raise UsageError(f"the logs come from different rovers ({', '.join(sorted(named))}); "
                          "fit them separately")
-    return rovers_mod.get(named.pop() if named else "planar")
+    return rovers.get(named.pop() if named else "planar")
 
 
 def run(args) -> int:
     import jax
 
-    from rover_jax.errors import UsageError
+    from ..errors import UsageError
 
     # Identification runs in float64: the multiple-shooting normal equations (stiff
     # continuity rows beside noise-weighted data rows) are far too ill-conditioned for
     # float32 Jacobians, and the reported intervals are only as good as their arithmetic.
     jax.config.update("jax_enable_x64", True)
 
-    if args.rover == "four-wheel" and not args.logs:
-        raise UsageError("the example log is the planar rover's; give a four-wheel LOG")
     paths = args.logs or [example_log_path()]
     rover = _choose_rover(args, paths)
-    pm = rover.params
-    fit = rover.default_fit if args.fit is _FIT_DEFAULT else tuple(
+    if not args.logs:
+        made_by = rovers.for_log_kind(_rover_in_metadata(paths[0]))
+        if rover is not made_by:
+            raise UsageError(f"the example log is the {made_by.name} rover's; give a "
+                             f"{rover.name} LOG")
+    pm = rover.parameters
+    fit = rover.identification.default_fit if args.fit is _FIT_DEFAULT else tuple(
         s.strip() for s in args.fit.split(",") if s.strip())
     if not fit:
         raise UsageError("--fit lists no parameter")
@@ -142,10 +147,10 @@ def run(args) -> int:
     # Every log validated before any work (a planar log given as four-wheel is missing
     # the torque_fl.. and steer_fl.. columns, and says so).
     logs = [read(p, args.topics, rover=rover.log_kind) for p in paths]
-    if rover is rovers_mod.FOUR_WHEEL:
+    if rover.flat_ground:
         for lg in logs:
             if float(np.max(np.abs(np.asarray(terrain_for_log(lg, args.terrain).heights)))) > 0:
-                raise UsageError(f"{lg.path}: the four-wheel rover moves in the horizontal "
+                raise UsageError(f"{lg.path}: the {rover.name} rover moves in the horizontal "
                                  "plane; its terrain must be flat")
     check_motor_constant(any(records_currents(lg, rover) for lg in logs), fit, overrides, init)
     truth = logs[0].meta.get("truth") if len(logs) == 1 else None
@@ -159,7 +164,7 @@ def run(args) -> int:
                       progress=lambda it, cost: say(f"    iteration {it}: cost {cost:.6g}"),
                       stage=lambda text: say(f"  {text}:"),
                       rover=rover)
-    from . import report
+    from identify import report
 
     print(report.table(result, truth))
     outputs = []

@@ -23,10 +23,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .errors import UsageError
-from .logs import si_unit
-from .rollout import PLANAR, Inputs, rollout
-from .statics import static_equilibrium
+from ..errors import UsageError
+from ..logs import si_unit
+from ..planar import PLANAR
+from ..rollout import Inputs, rollout
 
 __all__ = ["CHUNK_SECONDS", "run_intervals", "run_with_progress", "uniform_schedule",
            "replay_schedule", "log_metadata", "log_columns", "write_json", "plot_run"]
@@ -54,14 +54,11 @@ def _chunk(params, ref, terrain, state, t, dt, u, *, substeps, scheme, policy, r
     return final, rows
 
 
-_static_equilibrium = jax.jit(static_equilibrium)
-
-
 def run_intervals(params, terrain, state0, t, dt, u, *, substeps: int, scheme: str = "imex",
                   chunk: int, policy=None, progress=None, rover=PLANAR) -> dict[str, np.ndarray]:
     """Simulate len(t) log intervals (numpy arrays t, dt (K,), u (K, n_inputs)) in chunks of
     `chunk` intervals; returns the measured channels per interval start, (K,) numpy arrays
-    each. rover: the model (rollout.Rover); policy: the rollout's policy hook, evaluated once
+    each. rover: the model (`rover_jax.rovers.RoverModel`); policy: the rollout's policy hook, evaluated once
     per log interval (an arm servo), or None to hold each row's input."""
     K = t.shape[0]
     n_chunks = -(-K // chunk)
@@ -70,7 +67,7 @@ def run_intervals(params, terrain, state0, t, dt, u, *, substeps: int, scheme: s
         t = np.concatenate([t, t[-1] + dt[-1] * np.arange(1, pad + 1)])
         dt = np.concatenate([dt, np.full(pad, dt[-1])])
         u = np.concatenate([u, np.repeat(u[-1:], pad, axis=0)])
-    ref = _static_equilibrium(params) if rover is PLANAR else jax.jit(rover.reference)(params)
+    ref = jax.jit(rover.reference)(params)
     state = state0
     pieces = []
     start = time.perf_counter()

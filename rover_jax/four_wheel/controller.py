@@ -11,7 +11,7 @@ modified multiple impedance law reduces to computed torque on the rigid body,
 which gives M_des e'' + K_d e' + K_p e = 0 (eq 60) when Q is realised. Q (world frame) is
 rotated into the body frame: w = (F_X, F_Y, M_z), the paper's (f_T, f_l, N_n).
 
-Allocation (`rover_jax.allocation`): w over the eight unknowns (X_i, Y_i), weighted minimum
+Allocation (`rover_jax.four_wheel.allocation`): w over the eight unknowns (X_i, Y_i), weighted minimum
 norm, then the QP that keeps each wheel inside mu_i F_zi (times `friction_use`); the residual
 is reported when w is not achievable.
 
@@ -54,13 +54,14 @@ import jax
 import jax.numpy as jnp
 
 from .allocation import allocate
-from .controller import ClosedLoopResult, Gains
-from .four_wheel import model as M4
-from .four_wheel.actuators import ForceLoop4
-from .four_wheel.rover import four_wheel_rover, initial_state
-from .rollout import rollout, uniform_inputs
-from .terrain import Terrain
-from .trajectories import Trajectory, evaluate
+from ..planar.controller import ClosedLoopResult, Gains
+from . import model as M4
+from .actuators import ForceLoop4
+from .statics import initial_state
+from .. import rovers
+from ..rollout import rollout, uniform_inputs
+from ..terrain import Terrain
+from ..trajectories import Trajectory, evaluate
 
 __all__ = ["four_wheel_gains", "paper_four_wheel_gains", "FourWheelConfig", "Command4",
            "FourWheelForceLoop", "Stats4", "layer1", "body_wrench_demand", "steer_paper",
@@ -305,13 +306,13 @@ def closed_loop_rollout(params, gains: Gains, terrain: Terrain, trajectory: Traj
                         record: bool = True, record_every: int = 1, scheme: str = "imex",
                         ref=None) -> ClosedLoopResult:
     """Run the four-wheel two-layer controller for `duration` [s] at control period dt [s]
-    (zero-order hold) on `four_wheel_rover(config.load_transfer)`.
+    (zero-order hold) on the four-wheel model with `config.load_transfer`.
 
     duration, dt, substeps, record, record_every, scheme and the config's static fields are
     static; params, gains, terrain, trajectory and the limits may be traced, batched and
     differentiated. state0 defaults to rest at the origin heading yaw 0. substeps: integrator
     steps per period (default 1: dt = 1 ms). Until the spin solve of the four-wheel step got
-    the bisection safeguard and convergence test of `rover_jax._newton`, it stopped short
+    the bisection safeguard and convergence test of `rover_jax.newton`, it stopped short
     when a force loop switched on at rest, the loop torques chattered to 1e5 N m at 1 ms and
     this default was 2; now 1 and 8 substeps give the same peak torques (30.5 / 91.5 N m)
     and rms task errors within 0.2% on the short crab move of tune. Records (every
@@ -320,7 +321,7 @@ def closed_loop_rollout(params, gains: Gains, terrain: Terrain, trajectory: Traj
     """
     config = FourWheelConfig() if config is None else config
     dtype = params.m.dtype
-    rover = four_wheel_rover(config.load_transfer)
+    rover = rovers.for_params(params).with_options(load_transfer=config.load_transfer)
     ref = rover.reference(params) if ref is None else ref
     state0 = initial_state(params, 0.0, dtype) if state0 is None else state0
     K = int(round(duration / dt))
@@ -354,7 +355,7 @@ def crab_manoeuvre(dX=3.0, dY=2.0, t0=0.5, duration=6.0, dtype=None) -> Trajecto
     no numbers): from rest at the origin, quintic moves of X by dX and Y by dY [m] over the
     same [t0, t0 + duration] (the planar Fig 8's timing), yaw held at 0. The path is a
     straight diagonal travelled by steering all four wheels to atan(dY / dX) (a crab move)."""
-    from .trajectories import polynomial_move
+    from ..trajectories import polynomial_move
 
     return polynomial_move([0.0, 0.0, 0.0], [dX, dY, 0.0], t0, duration, dtype)
 
@@ -368,7 +369,7 @@ def quarter_turn(radius_min=2.0, straight=1.5, t0=0.5, duration=10.0, knot_dt=0.
     Sampled every knot_dt [s] and splined (C^2)."""
     import numpy as np
 
-    from .trajectories import sampled
+    from ..trajectories import sampled
 
     turn = 1.875 * (np.pi / 2) * radius_min  # arc length giving peak curvature 1/radius_min
     total = 2 * straight + turn

@@ -10,14 +10,8 @@ import math
 from typing import Mapping
 
 import jax
-import jax.numpy as jnp
-import numpy as np
 
-from .errors import InputError
-
-
-class ParameterError(InputError):
-    """A bad parameter value or name; the message is one line."""
+from ..parameters import ParameterError as ParameterError, ParameterSet
 
 
 @jax.tree_util.register_dataclass
@@ -53,8 +47,6 @@ class Params:
         return dataclasses.replace(self, **changes)
 
 
-PARAM_NAMES: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(Params))
-
 # Quantities that must be strictly positive / non-negative; the rest are free (psi0).
 _POSITIVE = ("m0", "J0", "L0", "L", "K_F", "K_R", "l_nF", "l_nR", "R_F", "R_R", "J_wF", "J_wR",
              "mu", "C_x", "C_y", "g", "v_eps")
@@ -75,6 +67,16 @@ _PAPER = dict(
 
 PRESETS = {"paper": _PAPER}
 
+PARAMETERS = ParameterSet(
+    cls=Params, positive=_POSITIVE, non_negative=_NON_NEGATIVE,
+    units={"m0": "kg", "J0": "kg m^2", "L0": "m", "m_arm": "kg", "L": "m", "J_arm": "kg m^2",
+           "psi0": "rad", "K_F": "N/m", "K_R": "N/m", "C_F": "N s/m", "C_R": "N s/m",
+           "l_nF": "m", "l_nR": "m", "R_F": "m", "R_R": "m", "m_w": "kg", "J_wF": "kg m^2",
+           "J_wR": "kg m^2", "mu": "", "C_x": "N", "C_y": "N/rad", "g": "m/s^2",
+           "v_eps": "m/s"},
+    presets=PRESETS, derived=_DERIVED)
+PARAM_NAMES: tuple[str, ...] = PARAMETERS.names
+
 
 def preset(name: str = "paper", overrides: Mapping[str, float] | None = None,
            dtype=None) -> Params:
@@ -83,19 +85,7 @@ def preset(name: str = "paper", overrides: Mapping[str, float] | None = None,
     Derived inertias (J_arm = m_arm L^2/12, J_w = m_w R^2/2) follow the other values unless
     they are overridden themselves.
     """
-    if name not in PRESETS:
-        raise ParameterError(f"unknown preset '{name}' (known: {', '.join(PRESETS)})")
-    values = dict(PRESETS[name])
-    overrides = dict(overrides or {})
-    for key in overrides:
-        if key not in PARAM_NAMES:
-            raise ParameterError(f"unknown parameter '{key}' (known: {', '.join(PARAM_NAMES)})")
-    values.update({k: float(v) for k, v in overrides.items()})
-    for key, rule in _DERIVED.items():
-        if key not in overrides:
-            values[key] = rule(values)
-    validate(values)
-    return from_dict(values, dtype=dtype)
+    return PARAMETERS.preset(name, overrides, dtype)
 
 
 def paper_params(dtype=None, **overrides) -> Params:
@@ -103,70 +93,20 @@ def paper_params(dtype=None, **overrides) -> Params:
     return preset("paper", overrides, dtype=dtype)
 
 
-def check_values(values: Mapping[str, float], names, positive, non_negative,
-                 kind: str = "") -> None:
-    """Raise ParameterError (one line) for a missing, non-finite, zero or negative value of
-    `names` (positive: must be > 0; non_negative: >= 0). kind: "four-wheel " etc. in messages.
-    Shared by both rovers' parameter modules."""
-    for key in names:
-        if key not in values:
-            raise ParameterError(f"{kind}parameter {key} is missing")
-        v = float(values[key])
-        if not math.isfinite(v):
-            raise ParameterError(f"parameter {key} = {v} is not finite")
-        if key in positive and v <= 0.0:
-            raise ParameterError(f"parameter {key} = {v} must be positive")
-        if key in non_negative and v < 0.0:
-            raise ParameterError(f"parameter {key} = {v} must not be negative")
-
-
 def validate(values: Mapping[str, float]) -> None:
     """Raise ParameterError (one line) for a non-finite, negative or zero physical value."""
-    check_values(values, PARAM_NAMES, _POSITIVE, _NON_NEGATIVE)
-
-
-def build(cls, names, values: Mapping[str, float], dtype=None):
-    """A parameter pytree `cls` of scalar leaves `names` from plain values."""
-    dtype = dtype or jnp.result_type(float)
-    return cls(**{k: jnp.asarray(values[k], dtype=dtype) for k in names})
-
-
-def floats(params, names) -> dict[str, float]:
-    """Plain floats (for JSON metadata); batched params are not accepted."""
-    return {k: float(np.asarray(getattr(params, k))) for k in names}
+    PARAMETERS.validate(values)
 
 
 def from_dict(values: Mapping[str, float], dtype=None) -> Params:
-    return build(Params, PARAM_NAMES, values, dtype)
+    return PARAMETERS.from_dict(values, dtype)
 
 
 def to_dict(params: Params) -> dict[str, float]:
     """Plain floats (for JSON metadata); batched params are not accepted."""
-    return floats(params, PARAM_NAMES)
-
-
-def parse_assignments_of(items, names, kind: str = "") -> dict[str, float]:
-    """`NAME=VALUE` strings (the `--set` option) into a dict, checking names against
-    `names`; kind ("four-wheel " etc.) names the rover in the unknown-name message."""
-    out: dict[str, float] = {}
-    for item in items or ():
-        for part in str(item).split(","):
-            part = part.strip()
-            if not part:
-                continue
-            if "=" not in part:
-                raise ParameterError(f"--set expects NAME=VALUE, got '{part}'")
-            key, val = (s.strip() for s in part.split("=", 1))
-            if key not in names:
-                raise ParameterError(f"unknown {kind}parameter '{key}' "
-                                     f"(known: {', '.join(names)})")
-            try:
-                out[key] = float(val)
-            except ValueError:
-                raise ParameterError(f"parameter {key}: '{val}' is not a number") from None
-    return out
+    return PARAMETERS.to_dict(params)
 
 
 def parse_assignments(items) -> dict[str, float]:
     """Parse `NAME=VALUE` strings (the `--set` option) into a dict, checking names."""
-    return parse_assignments_of(items, PARAM_NAMES)
+    return PARAMETERS.parse_assignments(items)

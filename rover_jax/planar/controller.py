@@ -44,10 +44,10 @@ from .actuators import ForceLoop
 from .model import State, StaticRef
 from .model import small_matmul as mm
 from .params import Params
-from .rollout import initial_state, rollout, uniform_inputs
-from .statics import static_equilibrium
-from .terrain import Terrain
-from .trajectories import Trajectory, evaluate
+from ..rollout import rollout, uniform_inputs
+from .statics import initial_state, static_equilibrium
+from ..terrain import Terrain
+from ..trajectories import Trajectory, evaluate
 
 # Gamma (eq 45, 50): the actuated coordinates (X, theta, psi) of q_b = (X, Z, theta, psi).
 GAMMA = ((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 1.0, 0.0), (0.0, 0.0, 0.0, 1.0))
@@ -466,12 +466,13 @@ def closed_loop_rollout(params: Params, gains: Gains, terrain: Terrain, trajecto
                         duration: float, dt: float = 1e-3, *, config: ControllerConfig | None = None,
                         state0: State | None = None, substeps: int = 1, record: bool = True,
                         record_every: int = 1, scheme: str = "imex",
-                        ref: StaticRef | None = None) -> ClosedLoopResult:
+                        ref: StaticRef | None = None, rover=None) -> ClosedLoopResult:
     """Run the two-layer controller for `duration` [s] at control period dt [s] (ZOH).
 
     duration, dt, substeps, record, record_every, scheme and the config's strings are static;
     everything else (params, gains, terrain, trajectory, limits) may be traced, batched by
-    vmap and differentiated. state0 defaults to rest at the static equilibrium.
+    vmap and differentiated. state0 defaults to rest at the static equilibrium. rover: the
+    planar model variant to roll out (default: the registered planar model).
     """
     config = ControllerConfig() if config is None else config
     dtype = params.m0.dtype
@@ -487,7 +488,7 @@ def closed_loop_rollout(params: Params, gains: Gains, terrain: Terrain, trajecto
     final, stats, recs = rollout(params, terrain, state0, inputs, law=law, policy=policy,
                                  policy_state=init_stats(state0), substeps=substeps,
                                  scheme=scheme, record=_record if record else None,
-                                 record_every=record_every, ref=ref)
+                                 record_every=record_every, ref=ref, rover=rover)
     if record:
         t_end = recs["t_command"] + dt
         recs = dict(recs, t=t_end, x_d=jax.vmap(lambda t: evaluate(trajectory, t)[0])(t_end))

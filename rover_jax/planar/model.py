@@ -21,11 +21,11 @@ import jax
 import jax.numpy as jnp
 from jax.ad_checkpoint import checkpoint_name
 
-from ._newton import SOLVED
+from ..newton import SOLVED
 from .params import Params
-from .terrain import Terrain, friction_scale, height, height_taylor
-from .trig import cos_sin
-from .tyre import longitudinal_force
+from ..terrain import Terrain, friction_scale, height, height_taylor
+from ..trig import cos_sin
+from ..tyre import longitudinal_force
 
 # Terrain reads that place the expansion point of the terrain at each contact
 # (local_terrain): the first at the strut's attach point, each later one at the contact on

@@ -1,7 +1,7 @@
 """`rover-jax simulate --rover four-wheel`: the general-motion rover open-loop, one log.
 
 Same log layout, schedule, chunked jitted rollout and metadata as the planar run
-(rover_jax/simulate.py, whose helpers this reuses): row k holds the measured outputs at t_k
+(rover_jax/cli/simulate.py, whose helpers this reuses): row k holds the measured outputs at t_k
 and the inputs (torque_fl.., steer_fl..) held from t_k to t_{k+1}; the sidecar carries the
 true four-wheel parameters under "parameters" and "truth".
 
@@ -19,12 +19,12 @@ import numpy as np
 
 from ..errors import UsageError
 from ..logs import read_log, write_log
-from ..recording import (log_columns, log_metadata, plot_run, replay_schedule, run_with_progress,
+from .recording import (log_columns, log_metadata, plot_run, replay_schedule, run_with_progress,
                          uniform_schedule, write_json)
 from ..terrain import parse_terrain_spec
-from .model import WHEELS
-from .params import parse_assignments, preset, to_dict
-from .rover import FOUR_WHEEL, INPUTS, OUTPUTS, initial_state
+from ..four_wheel.model import WHEELS
+from ..four_wheel.params import parse_assignments, preset, to_dict
+from ..four_wheel.rover import FOUR_WHEEL, INPUTS, OUTPUTS, initial_state
 
 EXCITE_HELP = """\
 four-wheel --excite program (torques in N m, steering in rad, t in s, D = duration), chosen

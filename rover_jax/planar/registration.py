@@ -9,7 +9,7 @@ wheels spin out; the terrain under the wheels is a map the deflections can be ma
 speed stays within bounds: dynamic programming over a grid of X (a Viterbi search), with
 each deflection's constant offset searched too (the deflections are measured from a static
 sag that moves with the stiffnesses the fit has yet to find). It serves as one more start
-candidate per segment (identify/rovers.py); where the terrain is flat under the wheels it
+candidate per segment (each rover's identification.py); where the terrain is flat under the wheels it
 carries no information and the other candidates win. docs/design/identification.md has the
 story.
 """
@@ -20,11 +20,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rover_jax import model
-from rover_jax.rollout import PLANAR
-from rover_jax.terrain import prepare
-
-from .signals import difference_noise, filled, local_quadratic
+from ..signals import difference_noise, filled, local_quadratic
+from ..terrain import prepare
+from . import model
+from .statics import static_equilibrium
 
 # The search grid: X cells [m] and the sample interval [s] the path is resolved at.
 _CELL = 0.01
@@ -119,7 +118,7 @@ def register(log, params, terrain) -> np.ndarray | None:
 def _deflections(params, terrain, grid, z, pitch, arm):
     """Both struts' deflections at every (sample, grid X): (n, G, 2), evaluated in blocks of
     samples so that the kinematics' intermediates stay small for a long log."""
-    ref = PLANAR.reference(params)
+    ref = static_equilibrium(params)
     surface = prepare(terrain)
     n = len(z)
     out = np.empty((n, grid.size, 2))
