@@ -6,6 +6,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from rover_jax.devices import per_device, shard_if_divisible
+from rover_jax.planar import initial_state
 from rover_jax.planar.controller import (
     DEFAULT_T_MAX,
     ControllerConfig,
@@ -15,9 +17,7 @@ from rover_jax.planar.controller import (
     task,
     tracking_loss,
 )
-from rover_jax.devices import per_device, shard_if_divisible
 from rover_jax.planar.params import paper_params
-from rover_jax.planar import initial_state
 from rover_jax.planar.statics import static_equilibrium
 from rover_jax.terrain import flat as flat_terrain
 from rover_jax.trajectories import combine, constant, polynomial_move

@@ -74,7 +74,7 @@ def main(argv=None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from identify import baseline
+    from bench import identify_baseline as baseline
     from identify.fit import fit_logs
 
     seconds = args.seconds if args.seconds is not None else (QUICK_SECONDS if args.quick else None)

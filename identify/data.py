@@ -17,10 +17,9 @@ import math
 
 import numpy as np
 
+from rover_jax import rovers
 from rover_jax import terrain as terrain_mod
 from rover_jax.logs import Log, LogError, current_of
-
-from rover_jax import rovers
 from rover_jax.parameters import ParameterError
 from rover_jax.planar import PLANAR
 from rover_jax.rovers import RoverModel

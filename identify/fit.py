@@ -30,23 +30,42 @@ from typing import Callable
 import jax
 import numpy as np
 
-from rover_jax.logs import Log
 from rover_jax import rovers
+from rover_jax.logs import Log
 from rover_jax.parameters import ParameterError
 from rover_jax.planar import PLANAR
 from rover_jax.rovers import RoverModel
-from rover_jax.signals import autocorrelation, difference_noise, integrated_autocorrelation_time
+from rover_jax.signals import (
+    autocorrelation,
+    difference_noise,
+    integrated_autocorrelation_time,
+)
 
 from . import sensors
-from .data import build_segments, check_logs, for_logs, records_currents, terrain_for_log
+from .data import (
+    build_segments,
+    check_logs,
+    for_logs,
+    records_currents,
+    terrain_for_log,
+)
 from .jacobian import gram, restrict, rmatvec, scale_rows
 from .problem import Problem
 from .segment_states import chain_from_previous, initial_states, segment_rms
-from .solvers import column_floor, huber_residuals, levenberg_marquardt, optax_then_lbfgs
+from .solvers import (
+    column_floor,
+    huber_residuals,
+    levenberg_marquardt,
+    optax_then_lbfgs,
+)
 from .uncertainty import Uncertainty, gauss_newton_uncertainty
 from .verdict import Verdict, judge
 
 DEFAULT_FIT = PLANAR.identification.default_fit  # each rover has its own
+# What `rover-jax identify` runs with no options (its command line takes its defaults from
+# here): besides the rover's default --fit, these keyword arguments of `fit_logs`.
+COMMAND_DEFAULTS = dict(preset="paper", terrain="flat", dt=1e-3, segment_seconds=0.5,
+                        method="lm", max_iter=30, holdout=0.2)
 # Fitted parameters stay within this factor of their start values.
 _BOUND_FACTOR = 50.0
 # Levenberg-Marquardt iterations of the states-only fits: every segment at the start, the
@@ -194,7 +213,7 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     progress(iteration, cost): after every Levenberg-Marquardt iteration; stage(text): when a
     stage of the fit begins ("continuation 1/3 ...", "final least squares"). solver: what
     runs each least-squares solve of method "lm", with the signature of
-    `solvers.levenberg_marquardt` (the default; identify/baseline.py passes SciPy's).
+    `solvers.levenberg_marquardt` (the default; bench/identify_baseline.py passes SciPy's).
     """
     t_start = time.perf_counter()
     if not jax.config.jax_enable_x64:

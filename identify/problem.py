@@ -26,11 +26,11 @@ import numpy as np
 from rover_jax import terrain as terrain_mod
 from rover_jax.devices import per_device
 from rover_jax.rollout import Inputs, rollout
+from rover_jax.rovers import RoverModel
 
 from . import sensors
 from .data import Segments
 from .jacobian import SegmentJacobian
-from rover_jax.rovers import RoverModel
 
 
 def _params(base, names, ref_values, theta):

@@ -9,10 +9,9 @@ any fixed-parameter variant without recompiling.
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 from typing import Callable
-
-import os
 
 import numpy as np
 

@@ -81,6 +81,13 @@ INPUT_COLUMNS = frozenset(PLANAR_INPUTS + FOUR_WHEEL_INPUTS + ("current_f", "cur
 CURRENT_OF = {"torque_f": "current_f", "torque_r": "current_r"}
 
 
+def example_log_path() -> str:
+    """The example log shipped inside the package (a `rover-jax simulate` run)."""
+    from importlib import resources
+
+    return str(resources.files("rover_jax") / "data" / "example_log.csv")
+
+
 def current_of(torque_column: str) -> str | None:
     """The current column that may replace a torque input column, None where none may."""
     return CURRENT_OF.get(torque_column)

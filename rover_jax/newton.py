@@ -1,9 +1,9 @@
 """Safeguarded scalar Newton with implicit-function-theorem gradients (elementwise).
 
-The four-wheel model's spin solves use `safeguarded_newton` (combined slip); the planar
-integrator's `integrators.solve_spin` is its own variant of the same solve: a lockstep loop
-under vmap (`lockstep_while`) and its derivative as a custom JVP at the solution, where
-`safeguarded_newton` still takes one differentiable Newton step after a batched while loop.
+`safeguarded_newton` is the one root finder of the wheel-spin solves of both rovers (each
+integrator's implicit stage solves its spin rates with it): bracketed Newton steps that fall
+back to bisection, run as a lockstep loop under vmap (`lockstep_while`), and its derivative
+as a custom JVP at the solution, so that no transformation differentiates the loop.
 """
 
 from __future__ import annotations
@@ -23,15 +23,14 @@ def lockstep_while(step, state, consts, iterations: int):
 
     `step` must be elementwise in every batch axis that a caller's vmap adds, and must keep
     an element that is done where it is (carry a mask of them and select the old value, as
-    `integrators.solve_spin` does), so that each lane's result does not depend on how long
+    `safeguarded_newton` does), so that each lane's result does not depend on how long
     the others take. Under vmap the loop then runs the batch in lockstep: one test of `done`
     over every lane per iteration, and the step applied to all of them. `lax.while_loop`
     batched by vmap instead carries a per-lane predicate and iteration count and selects
     between the old and new value of every carried array in every iteration: in the planar
     spin solves at batch 512 those selects, counters and copies were 17 of the 259 fused loops
     a step ran there. Gradients: none pass through the loop (callers give it no tangents:
-    `integrators.solve_spin` runs it inside a custom JVP, `safeguarded_newton` below on
-    stop-gradient inputs)."""
+    `safeguarded_newton` runs it inside a custom JVP)."""
 
     def plain(state, consts):
         def body(carry):
@@ -60,53 +59,74 @@ def lockstep_while(step, state, consts, iterations: int):
     return run(state, consts)
 
 
-def safeguarded_newton(residual, args, lo, hi, guess, iterations: int):
-    """Solve residual(w, args) = 0 elementwise for w in the bracket [lo, hi] (at most
-    `iterations` iterations).
+def newton_tolerance(dtype) -> float:
+    """Relative step [1] below which a solve stops: eps^(2/3) of the dtype (4e-11 in float64,
+    2e-5 in float32). The step that moved a component by less than that leaves an error of
+    its square (quadratic convergence), below the dtype's rounding, and a loop that stops
+    early saves most of its budget: from a warm start Newton typically needs one to three
+    iterations."""
+    return float(jnp.finfo(dtype).eps) ** (2.0 / 3.0)
+
+
+def safeguarded_newton(residual, bracket, args, guess, iterations: int):
+    """Solve residual(w, args) = 0 elementwise for w in the bracket (lo, hi) = bracket(args)
+    (at most `iterations` iterations), from `guess`.
 
     residual must be increasing in w (elementwise, each component depending on its own w
     only) with residual(lo) <= 0 <= residual(hi). Each iteration takes the Newton step when
-    it stays inside the current bracket and shrinks fast enough, and bisects otherwise
-    (Numerical Recipes' rtsafe), so it cannot diverge on a saturating curve, where plain
-    Newton overshoots by orders of magnitude, nor stall on one: from a saturated branch
+    it stays inside the current bracket and at least halves the last step, and bisects
+    otherwise (Numerical Recipes' rtsafe), so it cannot diverge on a saturating curve, where
+    plain Newton overshoots by orders of magnitude, nor stall on one: from a saturated branch
     (residual' = 1) the Newton step lands on the far end of the bracket, and from there back,
     so Newton alone can alternate between the two ends without ever shrinking the bracket.
     That happened at a force-loop start from rest on the four-wheel rover, whose tyre's
-    linear zone (0.025 rad/s of front-wheel spin) is 1e-4 of the bracket, and gave spin
-    rates of 7 rad/s and loop torques of 7e4 N m for a 2 N demand.
+    linear zone (0.025 rad/s of front-wheel spin) is 1e-4 of the bracket.
 
-    The loop runs on stop-gradient inputs; one differentiable Newton step from its converged
-    value carries the exact first derivative w.r.t. args (the residual vanishes there), so
-    forward and reverse mode never differentiate the loop.
+    A component stops (keeps its value) on the Newton step that moved it by at most
+    `newton_tolerance` relative: its error is then of order the tolerance squared. The loop
+    is `lockstep_while`, so under vmap each lane's result is what it would be alone.
+
+    Derivatives: a custom JVP by the implicit function theorem at the solution (w' =
+    -(dr/dargs args') / (dr/dw)); the loop is never differentiated, and the tangents of
+    `guess` are ignored. Everything traced must come in through `args` (residual and bracket
+    close over nothing traced).
     """
-    args_sg = jax.lax.stop_gradient(args)
-    lo, hi = jax.lax.stop_gradient((lo, hi))
-    ones = jnp.ones_like(lo)
+    tol = newton_tolerance(jnp.result_type(guess))
 
-    tol = float(jnp.finfo(lo.dtype).eps) ** (2.0 / 3.0)
-
-    def body(carry):
-        k, w, lo, hi, step_old, _ = carry
-        r, dr = jax.jvp(lambda x: residual(x, args_sg), (w,), (ones,))
+    def step(state, a):
+        # A component whose iteration has converged keeps its value (`frozen`), so under
+        # vmap, where the loop runs until every lane has converged, each result is what it
+        # would be alone, whatever its neighbours do.
+        w, lo, hi, last, frozen = state
+        r, dr = jax.jvp(lambda x: residual(x, a), (w,), (jnp.ones_like(w),))
         lo = jnp.where(r < 0, w, lo)
         hi = jnp.where(r > 0, w, hi)
-        step = r / dr
-        w_new = w - step
-        newton = ((w_new >= lo) & (w_new <= hi)
-                  & (2.0 * jnp.abs(step) <= jnp.abs(step_old)))  # at least halves
-        step = jnp.where(newton, step, w - 0.5 * (lo + hi))
-        done = jnp.all(newton & (jnp.abs(step) <= tol * (1.0 + jnp.abs(w))))
-        return k + 1, jnp.where(newton, w_new, 0.5 * (lo + hi)), lo, hi, jnp.abs(step), done
+        w_newton = w - r / dr
+        newton = (w_newton >= lo) & (w_newton <= hi) & (2.0 * jnp.abs(w_newton - w) <= last)
+        w_new = jnp.where(newton, w_newton, 0.5 * (lo + hi))
+        moved = jnp.abs(w_new - w)
+        frozen_new = frozen | (newton & (moved <= tol * (1.0 + jnp.abs(w))))
+        return ((jnp.where(frozen, w, w_new), lo, hi, jnp.where(frozen, last, moved),
+                 frozen_new), frozen_new)
 
-    def unfinished(carry):
-        return (carry[0] < iterations) & ~carry[5]
+    @jax.custom_jvp
+    def solved(a, w_guess):
+        lo, hi = bracket(a)
+        w0 = jnp.clip(w_guess, lo, hi)
+        # The first Newton step inside the bracket is always taken (it moves less than the
+        # bracket is wide).
+        state = (w0, lo, hi, 2.0 * (hi - lo), jnp.zeros(w0.shape, bool))
+        return lockstep_while(step, state, a, iterations)[0]
 
-    # A while loop that stops once every component has converged (relative Newton step
-    # below eps^(2/3), as the planar spin solve): warm starts take two or three iterations,
-    # a start on a saturated branch up to about twenty bisections and Newton steps.
-    w0 = jnp.clip(jax.lax.stop_gradient(guess), lo, hi)
-    _, w, _, _, _, _ = jax.lax.while_loop(
-        unfinished, body, (0, w0, lo, hi, 2.0 * (hi - lo), False))
-    w = checkpoint_name(jax.lax.stop_gradient(w), SOLVED)
-    r, dr = jax.jvp(lambda x: residual(x, args), (w,), (ones,))
-    return w - r / jax.lax.stop_gradient(dr)
+    @solved.defjvp
+    def _solved_jvp(primals, tangents):
+        a, w_guess = primals
+        t_a, _ = tangents
+        # Named for the rollout's checkpoint policy: reverse mode keeps the solution instead
+        # of running the loop again when it recomputes an interval.
+        w = checkpoint_name(solved(a, w_guess), SOLVED)
+        _, dr_dw = jax.jvp(lambda x: residual(x, a), (w,), (jnp.ones_like(w),))
+        _, dr_da = jax.jvp(lambda a_: residual(w, a_), (a,), (t_a,))
+        return w, -dr_da / dr_dw
+
+    return solved(args, guess)

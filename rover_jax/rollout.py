@@ -32,7 +32,6 @@ from .newton import SOLVED
 from .rovers import RoverModel
 from .terrain import Terrain, prepare
 
-
 # Reverse mode re-runs an interval from its starting state but keeps the iterates its loops
 # converged to (the spin rates' Newton solves, the contact abscissae: 14 numbers an interval
 # on the planar rover, 16 with the controller's kinematics), so the recomputation skips the

@@ -173,8 +173,8 @@ def _pads_in_loops(jaxpr, inside: bool = False) -> int:
 
 
 def test_reverse_mode_through_the_step_adds_no_pads():
-    """The step takes the entries of its small arrays with jnp.split (`model.unstack`,
-    `model.entries`), whose transpose is one concatenate. Indexing x[i] transposes to a pad
+    """The step takes the entries of its small arrays with jnp.split (`linalg.unstack`,
+    `linalg.entries`), whose transpose is one concatenate. Indexing x[i] transposes to a pad
     of the cotangent to x's full shape, one per entry, summed: 367 pads in this open-loop
     gradient's loop and 672 in the closed loop's before, and 1.2-1.25x slower gradients.
     The controller's small eliminations are not differentiated at all (`inverse_small`)."""

@@ -209,7 +209,7 @@ def test_unknown_parameter_exits_2(capsys, tmp_path):
 
 
 def test_example_log_ships_with_truth():
-    from rover_jax.cli.identify import example_log_path
+    from rover_jax.logs import example_log_path
 
     log = read_log(example_log_path())
     assert log.t[-1] - log.t[0] >= 20.0 - 1e-9
@@ -225,7 +225,7 @@ def test_fit_logs_refuses_float32():
     stopped at 1e4 times its float64 cost on the example log): it is refused, with the fix."""
     import jax
 
-    from rover_jax.cli.identify import example_log_path
+    from rover_jax.logs import example_log_path
 
     log = read_log(example_log_path())
     was = bool(jax.config.jax_enable_x64)

@@ -17,7 +17,7 @@ import pytest
 from rover_jax.cli import main
 from rover_jax.logs import read_log
 
-from identify.baseline import fit_logs_scipy, jacobian_sparsity
+from bench.identify_baseline import fit_logs_scipy, jacobian_sparsity
 from identify.fit import fit_logs
 
 TRUTH = dict(K_F=20500.0, K_R=21000.0, C_F=2050.0, C_R=4100.0, C_x=22000.0, mu=0.65)

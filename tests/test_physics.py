@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import rover_jax
+from rover_jax import linalg
 from rover_jax import tyre
 from rover_jax.planar import integrators, model, statics
 from rover_jax import terrain as terrain_lib
@@ -409,7 +410,7 @@ def test_spd_solve_and_its_derivative_equal_lapack():
     dM = jnp.asarray(rng.normal(size=(4, 4)))
     dM = dM + dM.T
     db = jnp.asarray(rng.normal(size=4))
-    ours = lambda M, b: model.solve_spd4(M, b)
+    ours = lambda M, b: linalg.solve_spd4(M, b)
     x, dx = jax.jvp(ours, (M, b), (dM, db))
     x_ref, dx_ref = jax.jvp(jnp.linalg.solve, (M, b), (dM, db))
     np.testing.assert_allclose(x, x_ref, rtol=1e-12)
@@ -427,6 +428,6 @@ def test_spd_solve_and_its_derivative_equal_lapack():
         lin = jax.linearize(f, M, b)[1]
         names = [e.primitive.name for e in jax.make_jaxpr(lin)(M, b).jaxpr.eqns]
         return names.count("div"), names.count("mul")
-    through_factor = arithmetic(lambda M, b: model.cho_solve4(model.cholesky4(M), b))
+    through_factor = arithmetic(lambda M, b: linalg.cho_solve4(linalg.cholesky4(M), b))
     divs, muls = arithmetic(ours)
     assert divs == 0 and 2 * (divs + muls) < sum(through_factor), ((divs, muls), through_factor)

@@ -19,10 +19,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rover_jax.planar import controller as C
-from rover_jax.devices import batch_mesh, per_device, shard_batch
 # The one compilation cache, under the name the notebooks and tests call it by here.
-from rover_jax.devices import enable_compilation_cache  # noqa: F401
+from rover_jax.devices import (
+    batch_mesh,
+    enable_compilation_cache,  # noqa: F401
+    per_device,
+    shard_batch,
+)
+from rover_jax.planar import controller as C
 
 from .objective import ObjectiveConfig, default_objective, rollout_metrics
 from .scenarios import Scenario

@@ -18,8 +18,8 @@ import os
 import jax.numpy as jnp
 import numpy as np
 
+from rover_jax.closed_loop import Gains
 from rover_jax.errors import UsageError
-from rover_jax.planar.controller import Gains
 
 FORMAT = "rover_jax.gains/1"
 

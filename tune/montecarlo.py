@@ -28,9 +28,8 @@ from typing import Callable
 import jax.numpy as jnp
 import numpy as np
 
-from rover_jax.errors import UsageError
-
 from rover_jax import rovers
+from rover_jax.errors import UsageError
 
 from .batch import DTYPE, evaluate
 from .gains_io import gains_to_dict

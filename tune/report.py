@@ -4,6 +4,7 @@ rover_jax.extras.MissingExtra without it)."""
 from __future__ import annotations
 
 import numpy as np
+
 from rover_jax.extras import require
 
 from .objective import TERMS, summarize

@@ -15,13 +15,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rover_jax.planar import controller as C
 from rover_jax import rovers
 from rover_jax import terrain as T
 from rover_jax import trajectories as TR
-from rover_jax.planar.params import Params
 from rover_jax.four_wheel import FOUR_WHEEL
 from rover_jax.planar import PLANAR
+from rover_jax.planar import controller as C
+from rover_jax.planar.params import Params
 from rover_jax.planar.statics import initial_state, static_equilibrium
 from rover_jax.rovers import RoverModel
 

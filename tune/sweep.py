@@ -15,10 +15,9 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from rover_jax.errors import UsageError
-from rover_jax.planar.controller import Gains
-
 from rover_jax import rovers
+from rover_jax.closed_loop import Gains
+from rover_jax.errors import UsageError
 from rover_jax.four_wheel import FOUR_WHEEL
 from rover_jax.planar import PLANAR
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from rover_jax.planar.controller import Gains
+from rover_jax.closed_loop import Gains
 
 MATRICES = ("M_des", "K_d", "K_p")
 MODES = ("diagonal", "full")

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from rover_jax.planar.controller import Gains
+from rover_jax.closed_loop import Gains
 from rover_jax.planar.params import Params
 
 from . import transforms

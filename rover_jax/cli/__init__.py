@@ -129,8 +129,12 @@ def main(argv=None) -> int:
     if run is None:
         parser.print_help(sys.stderr)
         return 2
-    from ..devices import (chunk_size, enable_compilation_cache, expose_cpu_cores,
-                          prefer_fast_compile)
+    from ..devices import (
+        chunk_size,
+        enable_compilation_cache,
+        expose_cpu_cores,
+        prefer_fast_compile,
+    )
 
     prefer_fast_compile(compile_bound=args.command in COMPILE_BOUND_COMMANDS)
     if args.command in BATCH_COMMANDS:

@@ -19,7 +19,7 @@ Measured in one run, for float32 and float64:
 - closed_loop: throughput of the closed-loop workload (bench/workloads.py), timed as the
   open loop;
 - identify_s: the wall time of the default fit of the example log, compilation included
-  (`identify.bench_identify`).
+  (`bench.identify_baseline.bench_identify`).
 """
 
 from __future__ import annotations
@@ -34,10 +34,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from bench.workloads import closed_loop_workload
+
 from ..devices import per_device, shard_if_divisible
 from ..errors import UsageError
-
-from bench.workloads import closed_loop_workload
 
 DTYPES = ("float32", "float64")
 FULL = dict(batches=(1, 16, 256, 4096, 8192), steps=500, grad_batch=64, grad_steps=200,
@@ -242,10 +242,10 @@ def measure_memory(dtype_name: str = "float64") -> dict:
 
 
 def measure_numpy(steps: int) -> float:
+    from bench import numpy_ref as ref
+
     from ..planar.params import preset, to_dict
     from ..terrain import parse_terrain_spec
-
-    from bench import numpy_ref as ref
 
     p = to_dict(preset("paper"))
     terrain = ref.NpTerrain(parse_terrain_spec(TERRAIN))
@@ -290,7 +290,7 @@ def measure_closed_loop_grad(dtype_name: str, batch: int, steps: int):
 
 
 def measure_identify():
-    from identify import bench_identify
+    from bench.identify_baseline import bench_identify
 
     value = bench_identify()
     _log(f"identification of the example log: {value:.2f} s")

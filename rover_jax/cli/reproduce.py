@@ -35,12 +35,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..planar import controller as C
-from ..extras import figures_wanted, require
 from .. import terrain as terrain_mod
 from .. import trajectories as TR
-from ..planar.params import paper_params
+from ..extras import figures_wanted, require
+from ..planar import controller as C
 from ..planar import initial_state
+from ..planar.params import paper_params
 from ..planar.statics import static_equilibrium
 
 TASK_NAMES = ("X", "theta", "z_ee")

@@ -25,14 +25,27 @@ import numpy as np
 
 from ..errors import UsageError
 from ..extras import require
-from ..logs import (LOG_FORMATS, PLANAR_INPUTS, PLANAR_OUTPUTS, PLANAR_SENSORS, read_log,
-                   write_log)
-from ..planar.params import PARAM_NAMES, PRESETS, parse_assignments, preset, to_dict
+from ..logs import (
+    LOG_FORMATS,
+    PLANAR_INPUTS,
+    PLANAR_OUTPUTS,
+    PLANAR_SENSORS,
+    read_log,
+    write_log,
+)
 from ..planar import initial_state
-from .recording import (log_columns, log_metadata, plot_run, replay_schedule, run_with_progress,
-                        uniform_schedule, write_json)
+from ..planar.params import PARAM_NAMES, PRESETS, parse_assignments, preset, to_dict
 from ..sensors import load_sensors, motor_columns, sensor_columns
 from ..terrain import TERRAIN_KINDS, parse_terrain_spec
+from .recording import (
+    log_columns,
+    log_metadata,
+    plot_run,
+    replay_schedule,
+    run_with_progress,
+    uniform_schedule,
+    write_json,
+)
 
 # Arm PD servo about the reference angle (docs/model.md has no arm controller for open-loop runs):
 # tau_arm = tau_hold + K (psi_ref - psi) - D psi'. With the arm's inertia about its joint,

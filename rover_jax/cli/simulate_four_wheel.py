@@ -18,13 +18,20 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import UsageError
-from ..logs import read_log, write_log
-from .recording import (log_columns, log_metadata, plot_run, replay_schedule, run_with_progress,
-                         uniform_schedule, write_json)
-from ..terrain import parse_terrain_spec
 from ..four_wheel.model import WHEELS
 from ..four_wheel.params import parse_assignments, preset, to_dict
 from ..four_wheel.rover import FOUR_WHEEL, INPUTS, OUTPUTS, initial_state
+from ..logs import read_log, write_log
+from ..terrain import parse_terrain_spec
+from .recording import (
+    log_columns,
+    log_metadata,
+    plot_run,
+    replay_schedule,
+    run_with_progress,
+    uniform_schedule,
+    write_json,
+)
 
 EXCITE_HELP = """\
 four-wheel --excite program (torques in N m, steering in rad, t in s, D = duration), chosen

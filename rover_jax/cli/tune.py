@@ -201,7 +201,8 @@ def run_tune(args) -> int:
 
 def run_sweep(args) -> int:
     from tune import gains_io, report, scenarios
-    from tune.sweep import parse_axis, run_sweep as sweep
+    from tune.sweep import parse_axis
+    from tune.sweep import run_sweep as sweep
 
     scenario, params, say = _setup(args)
     _positive("--terrains", args.terrains)
@@ -240,7 +241,8 @@ def run_sweep(args) -> int:
 
 
 def run_montecarlo(args) -> int:
-    from tune import gains_io, montecarlo as MC, report
+    from tune import gains_io, report
+    from tune import montecarlo as MC
 
     scenario, params, say = _setup(args)
     _positive("--n", args.n)

@@ -29,13 +29,24 @@ Not built: the suspension corner per wheel (z, pitch, roll, susp_* of the log sc
 non-flat terrain.
 """
 
-from .actuators import ForceLoop4 as ForceLoop4, OpenLoop4 as OpenLoop4
-from .integrators import SCHEMES as SCHEMES, imex_step as imex_step, rk4_step as rk4_step
-from .model import (WHEELS as WHEELS, FourWheelRef as FourWheelRef,
-                    FourWheelState as FourWheelState, kinetic_energy as kinetic_energy)
-from .params import (PARAM_NAMES as PARAM_NAMES, FourWheelParams as FourWheelParams,
-                     paper_four_wheel_params as paper_four_wheel_params,
-                     parse_assignments as parse_assignments, preset as preset)
-from .rover import (FOUR_WHEEL as FOUR_WHEEL, INPUTS as INPUTS, OUTPUTS as OUTPUTS,
-                    four_wheel_rover as four_wheel_rover, measurements as measurements)
-from .statics import initial_state as initial_state, reference as reference
+from .actuators import ForceLoop4 as ForceLoop4
+from .actuators import OpenLoop4 as OpenLoop4
+from .integrators import SCHEMES as SCHEMES
+from .integrators import imex_step as imex_step
+from .integrators import rk4_step as rk4_step
+from .model import WHEELS as WHEELS
+from .model import FourWheelRef as FourWheelRef
+from .model import FourWheelState as FourWheelState
+from .model import kinetic_energy as kinetic_energy
+from .params import PARAM_NAMES as PARAM_NAMES
+from .params import FourWheelParams as FourWheelParams
+from .params import paper_four_wheel_params as paper_four_wheel_params
+from .params import parse_assignments as parse_assignments
+from .params import preset as preset
+from .rover import FOUR_WHEEL as FOUR_WHEEL
+from .rover import INPUTS as INPUTS
+from .rover import OUTPUTS as OUTPUTS
+from .rover import four_wheel_rover as four_wheel_rover
+from .rover import measurements as measurements
+from .statics import initial_state as initial_state
+from .statics import reference as reference

@@ -54,6 +54,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..linalg import spd_solve3
+
 __all__ = ["Allocation", "wrench_matrix", "body_wrench", "weighted_min_norm", "allocate",
            "NEWTON_ITERATIONS", "POLISH_ITERATIONS"]
 
@@ -96,23 +98,6 @@ def _norm(z):
     zz = jnp.sum(z * z, axis=-1)
     safe = jnp.where(zz > 0, zz, 1.0)
     return jnp.where(zz > 0, jnp.sqrt(safe), 0.0)
-
-
-def _solve3(M, b):
-    """M^-1 b for a symmetric positive definite (3, 3) M (unrolled Cholesky)."""
-    l00 = jnp.sqrt(M[0, 0])
-    l10 = M[1, 0] / l00
-    l20 = M[2, 0] / l00
-    l11 = jnp.sqrt(M[1, 1] - l10 * l10)
-    l21 = (M[2, 1] - l20 * l10) / l11
-    l22 = jnp.sqrt(M[2, 2] - l20 * l20 - l21 * l21)
-    y0 = b[0] / l00
-    y1 = (b[1] - l10 * y0) / l11
-    y2 = (b[2] - l20 * y0 - l21 * y1) / l22
-    x2 = y2 / l22
-    x1 = (y1 - l21 * x2) / l11
-    x0 = (y0 - l10 * x1 - l20 * x2) / l00
-    return jnp.stack([x0, x1, x2])
 
 
 class _Problem(NamedTuple):
@@ -174,7 +159,7 @@ def _newton(pb: _Problem, eps, y0, iterations: int, floor):
 
     def body(_, y):
         grad, curv = _gradient_and_curvature(pb, eps, y, floor)
-        p = _solve3(curv, grad)
+        p = spd_solve3(curv, grad)
         # Trust region relative to |y|: on the saturated piece the dual is nearly flat along y
         # itself (curvature eps only), so a Newton step can be many orders of magnitude longer
         # than the scale on which the wheels' directions change. Growing |y| by at most a
@@ -200,7 +185,7 @@ def weighted_min_norm(w, positions, limits) -> jax.Array:
     Meets A u = w exactly whenever at least two wheels have c_i > 0 (A C A^T invertible)."""
     A = wrench_matrix(positions)
     c2 = jnp.repeat(limits, 2)
-    y = _solve3((A * c2) @ A.T, w)
+    y = spd_solve3((A * c2) @ A.T, w)
     return (c2 * (A.T @ y)).reshape(4, 2)
 
 
@@ -255,7 +240,7 @@ def allocate(w, positions, limits, *, moment_scale=None, eps: float | None = Non
     eps_d = jnp.where(feasible, 0.0, eps_abs)
     y_sg = jax.lax.stop_gradient(y_star)
     grad, curv = _gradient_and_curvature(pb, eps_d, y_sg, floor)
-    step = _solve3(curv, grad)
+    step = spd_solve3(curv, grad)
     y = y_sg + (step - jax.lax.stop_gradient(step))
 
     f, _, r = _wheel_forces(pb, y)

@@ -53,15 +53,15 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .allocation import allocate
-from ..planar.controller import ClosedLoopResult, Gains
-from . import model as M4
-from .actuators import ForceLoop4
-from .statics import initial_state
 from .. import rovers
+from ..closed_loop import ClosedLoopResult, Gains
 from ..rollout import rollout, uniform_inputs
 from ..terrain import Terrain
 from ..trajectories import Trajectory, evaluate
+from . import model as M4
+from .actuators import ForceLoop4
+from .allocation import allocate
+from .statics import initial_state
 
 __all__ = ["four_wheel_gains", "paper_four_wheel_gains", "FourWheelConfig", "Command4",
            "FourWheelForceLoop", "Stats4", "layer1", "body_wrench_demand", "steer_paper",
@@ -74,7 +74,7 @@ DEFAULT_T_MAX = (75.0, 75.0, 225.0, 225.0)
 
 
 def four_wheel_gains(M_des=1.0, K_d=20.0, K_p=200.0, K_F=200.0, dtype=None) -> Gains:
-    """Diagonal gains for (X, Y, yaw) and four force loops, as the planar `Gains` pytree
+    """Diagonal gains for (X, Y, yaw) and four force loops (the `Gains` pytree
     (M_des, K_d, K_p (3, 3); K_F (4,) [m]), so tune/'s transforms apply unchanged."""
     dtype = dtype or jnp.result_type(float)
     d3 = lambda v: jnp.diag(jnp.broadcast_to(jnp.asarray(v, dtype), (3,)))

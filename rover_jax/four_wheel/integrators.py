@@ -17,7 +17,7 @@ Each implicit stage solves, for x = (v (3), w (4)) = (X', Y', yaw', spin rates),
 
 by Newton on v with the spins eliminated: for every trial v the spins are solved exactly,
 wheel by wheel, by the safeguarded scalar Newton of `rover_jax.newton` (bracket from
-|F_x| <= mu F_z, the planar `solve_spin` idea with combined slip), and the step for v uses
+|F_x| <= mu F_z, as the planar spin solve, with combined slip), and the step for v uses
 the Schur complement of the coupled 7x7 Jacobian, i.e. the exact Jacobian of the reduced
 residual. v is kept in its own bracket v_b +- h (sum mu F_z) / (m, m, I_z / r) (no tyre
 can push harder), which tames the first iterate after a command change. Three Newton
@@ -34,6 +34,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
+from ..linalg import solve3
 from ..newton import safeguarded_newton
 from . import model
 from .model import FourWheelState
@@ -50,20 +51,13 @@ SPIN_WARM_ITERATIONS = 40
 BODY_ITERATIONS = 3  # Newton steps on the body twist per stage
 
 
-def _solve3(S, b):
-    """x = S^-1 b for a 3x3 S by its adjugate (rows r_i: columns r1 x r2, r2 x r0, r0 x r1)."""
-    r0, r1, r2 = S[0], S[1], S[2]
-    c0, c1, c2 = jnp.cross(r1, r2), jnp.cross(r2, r0), jnp.cross(r0, r1)
-    return (c0 * b[0] + c1 * b[1] + c2 * b[2]) / jnp.dot(r0, c0)
-
-
 def _newton_direction(Jm, r):
     """Full Newton step dx = Jm^-1 r of the coupled 7x7 system through the Schur complement;
     the spin block of Jm is diagonal (each wheel's residual involves its own spin only)."""
     A, B, C = Jm[:3, :3], Jm[:3, 3:], Jm[3:, :3]
     D = jnp.diagonal(Jm[3:, 3:])
     S = A - B @ (C / D[:, None])
-    dv = _solve3(S, r[:3] - B @ (r[3:] / D))
+    dv = solve3(S, r[:3] - B @ (r[3:] / D))
     dw = (r[3:] - C @ dv) / D
     return jnp.concatenate([dv, dw])
 
@@ -99,13 +93,14 @@ def _stage_solve(p, ref, terrain, law, command, q, acc, base, h, guess, load_tra
     w_hi = base_sg[3:] + h_sg * spin_rate_of_force(-F_lim)
 
     def spin_residual(w, sa):
-        V, V_l = sa
+        V, V_l, _, _ = sa
         F_x, _ = model.tyre_forces(p_sg, V, V_l, w, F_z_sg, mu_sg, classic)
         return w - base_sg[3:] - h_sg * spin_rate_of_force(F_x)
 
     def spins(v, w_guess, iterations):
-        sa = model.wheel_velocities(p_sg, yaw_sg, v, delta_sg)
-        return safeguarded_newton(spin_residual, sa, w_lo, w_hi, w_guess, iterations)
+        V, V_l = model.wheel_velocities(p_sg, yaw_sg, v, delta_sg)
+        return safeguarded_newton(spin_residual, lambda sa: sa[2:], (V, V_l, w_lo, w_hi),
+                                  w_guess, iterations)
 
     a, b = model.wheel_positions(p_sg)
     F_sum = jnp.sum(F_lim)

@@ -28,7 +28,8 @@ from typing import Mapping
 
 import jax
 
-from ..parameters import ParameterError as ParameterError, ParameterSet
+from ..parameters import ParameterError as ParameterError
+from ..parameters import ParameterSet
 
 
 @jax.tree_util.register_dataclass

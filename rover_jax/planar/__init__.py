@@ -12,10 +12,21 @@ suspension struts, two driven wheels on Dugoff tyres, a one-joint arm.
   it for planar parameters).
 """
 
-from .actuators import ForceLoop as ForceLoop, OpenLoop as OpenLoop
-from .integrators import SCHEMES as SCHEMES, imex_step as imex_step, rk4_step as rk4_step
-from .model import State as State, StaticRef as StaticRef, energy as energy
-from .params import (PARAM_NAMES as PARAM_NAMES, PARAMETERS as PARAMETERS, Params as Params,
-                     paper_params as paper_params, preset as preset)
-from .rover import PLANAR as PLANAR, PLANAR_ROLLED as PLANAR_ROLLED, measurements as measurements
-from .statics import initial_state as initial_state, static_equilibrium as static_equilibrium
+from .actuators import ForceLoop as ForceLoop
+from .actuators import OpenLoop as OpenLoop
+from .integrators import SCHEMES as SCHEMES
+from .integrators import imex_step as imex_step
+from .integrators import rk4_step as rk4_step
+from .model import State as State
+from .model import StaticRef as StaticRef
+from .model import energy as energy
+from .params import PARAM_NAMES as PARAM_NAMES
+from .params import PARAMETERS as PARAMETERS
+from .params import Params as Params
+from .params import paper_params as paper_params
+from .params import preset as preset
+from .rover import PLANAR as PLANAR
+from .rover import PLANAR_ROLLED as PLANAR_ROLLED
+from .rover import measurements as measurements
+from .statics import initial_state as initial_state
+from .statics import static_equilibrium as static_equilibrium

@@ -39,30 +39,20 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .. import linalg
+from ..closed_loop import ClosedLoopResult, Gains
+from ..linalg import small_matmul as mm
+from ..rollout import rollout, uniform_inputs
+from ..terrain import Terrain
+from ..trajectories import Trajectory, evaluate
 from . import model
 from .actuators import ForceLoop
 from .model import State, StaticRef
-from .model import small_matmul as mm
 from .params import Params
-from ..rollout import rollout, uniform_inputs
 from .statics import initial_state, static_equilibrium
-from ..terrain import Terrain
-from ..trajectories import Trajectory, evaluate
 
 # Gamma (eq 45, 50): the actuated coordinates (X, theta, psi) of q_b = (X, Z, theta, psi).
 GAMMA = ((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 1.0, 0.0), (0.0, 0.0, 0.0, 1.0))
-
-
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
-class Gains:
-    """Impedance M_des, K_d, K_p (3, 3) [task units] and force-loop gains K_F (2,) [m].
-    All leaves are differentiable; keep them positive (definite)."""
-
-    M_des: jax.Array
-    K_d: jax.Array
-    K_p: jax.Array
-    K_F: jax.Array
 
 
 def diagonal_gains(M_des=1.0, K_d=20.0, K_p=200.0, K_F=200.0, dtype=None) -> Gains:
@@ -234,9 +224,9 @@ def task(kin: model.Kinematics, q, qd):
     The end effector is at distance L along the arm and the arm CoM at L/2, so
     z_ee = 2 z_arm - z_c: its Jacobian and velocity-product term come from the model's own.
     """
-    pos, jac, kappa = model.unstack(kin.pos), model.unstack(kin.jac), model.unstack(kin.kappa)
+    pos, jac, kappa = linalg.unstack(kin.pos), linalg.unstack(kin.jac), linalg.unstack(kin.kappa)
     z_ee = 2.0 * pos[3] - pos[1]
-    x = jnp.stack([pos[0], model.unstack(q)[2], z_ee])
+    x = jnp.stack([pos[0], linalg.unstack(q)[2], z_ee])
     e_theta = jnp.array([0.0, 0.0, 1.0, 0.0], kin.jac.dtype)
     J = jnp.stack([jac[0], e_theta, 2.0 * jac[3] - jac[1]])
     Jd_qd = jnp.stack([kappa[0], jnp.zeros_like(kappa[0]), 2.0 * kappa[3] - kappa[1]])
@@ -253,7 +243,7 @@ def generalised_inverse(J, H, inverse: str = "consistent"):
         P = mm(J.T, inverse_small(mm(J, J.T)))
         return P, jnp.zeros((4,), J.dtype)
     if inverse == "consistent":
-        H_Z = model.unstack(H)[1]
+        H_Z = linalg.unstack(H)[1]
         A_inv = inverse_small(jnp.concatenate([J, H_Z[None]], axis=0))
         P, p = jnp.split(A_inv, [3], axis=1)
         return P, p[:, 0]
@@ -281,8 +271,8 @@ def structured_inverses(J, H):
     [0, 0, 1/l]]. Both are singular only where the general ones are (l = 0: an upright arm
     cannot move z_ee). Replaces two pivoted eliminations, whose derivatives were the largest
     part of the closed-loop gradient (`test_structured_inverses_equal_the_eliminations`)."""
-    l = model.entries(J)[2][2]
-    H_ZX, H_ZZ, H_Zth, H_Zpsi = model.unstack(model.unstack(H)[1])
+    l = linalg.entries(J)[2][2]
+    H_ZX, H_ZZ, H_Zth, H_Zpsi = linalg.unstack(linalg.unstack(H)[1])
     inv = 1.0 / (H_Zpsi - l * H_ZZ)
     y_psi = (-H_ZX * inv, (l * H_ZZ - H_Zth) * inv, -H_ZZ * inv)
     one, zero = jnp.ones_like(l), jnp.zeros_like(l)
@@ -309,8 +299,8 @@ def task_model(H, C, G, J, Jd_qd, inverse: str = "consistent") -> TaskModel:
         W = solve_small(Gamma_JT, Gamma)
     Hp = mm(H, p)
     H_t = mm(mm(W, H), P)
-    C_t = mm(W, C - Hp * model.unstack(C)[1]) - mm(H_t, Jd_qd)
-    G_t = mm(W, G - Hp * model.unstack(G)[1])
+    C_t = mm(W, C - Hp * linalg.unstack(C)[1]) - mm(H_t, Jd_qd)
+    G_t = mm(W, G - Hp * linalg.unstack(G)[1])
     return TaskModel(H_t, C_t, G_t, Gamma_JT)
 
 
@@ -342,16 +332,16 @@ def traction_matrix(params: Params, kin: model.Kinematics):
     theta) of a unit traction at wheel i, through its wheel centre plus the motor reaction
     R_i (T_i = R_i F_i at the slip equilibrium), i.e. traction_forces + motor_forces: the X
     and theta entries of the wheel centre's x row of the Jacobian, plus R_i on theta."""
-    J = model.entries(kin.jac)
-    R_F, R_R = model.unstack(model.radii(params))
+    J = linalg.entries(kin.jac)
+    R_F, R_R = linalg.unstack(model.radii(params))
     return jnp.stack([jnp.stack([J[4][0], J[6][0]]),
                       jnp.stack([J[4][2] + R_F, J[6][2] + R_R])])
 
 
 def condition_number(B):
     """2-norm condition number of a 2x2 matrix (closed form)."""
-    fro2 = model.small_sum(model.small_sum(B * B))
-    (B00, B01), (B10, B11) = model.entries(B)
+    fro2 = linalg.small_sum(linalg.small_sum(B * B))
+    (B00, B01), (B10, B11) = linalg.entries(B)
     det = B00 * B11 - B01 * B10
     disc = jnp.sqrt(jnp.maximum(fro2 * fro2 - 4.0 * det * det, 0.0))
     return (fro2 + disc) / (2.0 * jnp.abs(det) + 1e-300)
@@ -367,9 +357,9 @@ def traction_split(B, F_X, tau_theta, normal_load, split_damping):
     difference mode's moment arm (~1 mm on level ground) and r the moment not given by alpha s.
     lambda = 0 gives B^-1 exactly.
     """
-    s = normal_load / model.small_sum(normal_load)
+    s = normal_load / linalg.small_sum(normal_load)
     n = jnp.array([1.0, -1.0], B.dtype)
-    B0, B1 = model.unstack(B)
+    B0, B1 = linalg.unstack(B)
     b0s, b0n = mm(B0, s), mm(B0, n)
     b1s, b1n = mm(B1, s), mm(B1, n)
     beta = b1n - b1s * b0n / b0s
@@ -399,7 +389,7 @@ def make_policy(gains: Gains, trajectory: Trajectory, config: ControllerConfig, 
                                   config.inverse, start)
         B = traction_matrix(params, kin)
         cond_B = condition_number(B)
-        F_X, tau_theta, tau_arm = model.unstack(Q_act)
+        F_X, tau_theta, tau_arm = linalg.unstack(Q_act)
         F_raw = traction_split(B, F_X, tau_theta, kin.normal_load, config.split_damping)
         limit = config.friction_use * kin.mu * kin.normal_load
         torque_limit = config.T_max / model.radii(params)
@@ -452,16 +442,6 @@ def _record(params, ref, terrain, law, command: Command, state: State, start=Non
 _record.uses_start = True
 
 
-class ClosedLoopResult(NamedTuple):
-    """final_state; stats (ControllerStats); records: dict of (K // record_every, ...) arrays
-    at the end of every record_every-th period (t, x, x_d, force_des, traction, torque, tau_arm,
-    cond_B, normal_load, q, qd), or None."""
-
-    final_state: State
-    stats: ControllerStats
-    records: dict | None
-
-
 def closed_loop_rollout(params: Params, gains: Gains, terrain: Terrain, trajectory: Trajectory,
                         duration: float, dt: float = 1e-3, *, config: ControllerConfig | None = None,
                         state0: State | None = None, substeps: int = 1, record: bool = True,
@@ -472,7 +452,8 @@ def closed_loop_rollout(params: Params, gains: Gains, terrain: Terrain, trajecto
     duration, dt, substeps, record, record_every, scheme and the config's strings are static;
     everything else (params, gains, terrain, trajectory, limits) may be traced, batched by
     vmap and differentiated. state0 defaults to rest at the static equilibrium. rover: the
-    planar model variant to roll out (default: the registered planar model).
+    planar model variant to roll out (default: the registered planar model). The records
+    (record=True): t, x, x_d, force_des, traction, torque, tau_arm, cond_B, normal_load, q, qd.
     """
     config = ControllerConfig() if config is None else config
     dtype = params.m0.dtype

@@ -17,9 +17,10 @@ are the previous step's last: first same as last, `imex_step_from`), four scalar
 wheel (two coupling sweeps in each implicit stage).
 
 Gradients of the implicit solve use the implicit function theorem rather than the Newton
-loop (`solve_spin`'s custom JVP): the loop's result is the solution, and its derivative is
--(dr/dp) / (dr/dw) of the residual r there, so neither mode differentiates the loop, reverse
-mode stores nothing of it, and a forward pass evaluates no tyre beyond the loop's own.
+loop (`rover_jax.newton.safeguarded_newton`'s custom JVP): the loop's result is the
+solution, and its derivative is -(dr/dp) / (dr/dw) of the residual r there, so neither mode
+differentiates the loop, reverse mode stores nothing of it, and a forward pass evaluates no
+tyre beyond the loop's own.
 """
 
 from __future__ import annotations
@@ -30,12 +31,12 @@ from typing import Callable
 
 import jax
 import jax.numpy as jnp
-from jax.ad_checkpoint import checkpoint_name
 
-from . import model
-from ..newton import SOLVED, lockstep_while
-from .model import State
+from .. import linalg
+from ..newton import safeguarded_newton
 from ..tyre import longitudinal_force
+from . import model
+from .model import State
 
 _GAMMA = 1.0 - 2.0**-0.5
 _DELTA = 1.0 - 1.0 / (2.0 * _GAMMA)
@@ -75,72 +76,26 @@ def _spin_rate_fn(params, kin, law, command, classic):
     return g, g_of_force, args
 
 
-def _newton_tolerance(dtype):
-    """Relative step [1] below which the spin Newton loop stops: eps^(2/3) of the dtype
-    (4e-11 in float64, 2e-5 in float32). The step that moved a wheel by less than that leaves
-    an error of its square (quadratic convergence), below the dtype's rounding, and a loop
-    that stops early saves most of its budget: from the previous stage's spin rate Newton
-    typically needs one to three iterations."""
-    return float(jnp.finfo(dtype).eps) ** (2.0 / 3.0)
-
-
 def solve_spin(params, kin, law, command, base, h, guess, classic=False,
                iterations=NEWTON_ITERATIONS):
-    """Solve omega = base + h * omega'(omega) per wheel (backward-Euler-like stage).
+    """Solve omega = base + h * omega'(omega) per wheel (backward-Euler-like stage), by
+    `rover_jax.newton.safeguarded_newton`.
 
     omega'(omega) is decreasing in omega (the traction grows with spin and the torque law does
     not), so the residual is increasing and bracketed by the extreme tractions +-mu F_z.
     """
     g, g_of_force, args = _spin_rate_fn(params, kin, law, command, classic)
 
-    def residual(w, a, b, hh):
+    def residual(w, consts):
+        a, b, hh = consts
         return w - b - hh * g(w, a)
 
-    tol = _newton_tolerance(base.dtype)
-
-    def step(state, consts):
-        # A wheel whose iteration has converged keeps its value (`frozen`), so under vmap,
-        # where the loop runs until every wheel of the batch has converged, each wheel's
-        # result is what it would be alone, whatever its neighbours do.
-        w, lo, hi, frozen = state
+    def bracket(consts):
         a, b, hh = consts
-        r, dr = jax.jvp(lambda x: residual(x, a, b, hh), (w,), (jnp.ones_like(w),))
-        lo = jnp.where(r < 0, w, lo)
-        hi = jnp.where(r > 0, w, hi)
-        w_new = w - r / dr
-        inside = (w_new >= lo) & (w_new <= hi)
-        w_new = jnp.where(inside, w_new, 0.5 * (lo + hi))
-        frozen_new = frozen | (inside & (jnp.abs(w_new - w) <= tol * (1.0 + jnp.abs(w))))
-        return (jnp.where(frozen, w, w_new), lo, hi, frozen_new), frozen_new
-
-    @jax.custom_jvp
-    def solved(a, b, hh, w_guess):
-        # A wheel freezes on the Newton step that moved it by at most tol: its error is then
-        # of order tol^2 (quadratic convergence), below the dtype's rounding.
         F_lim = a[1] * a[2]
-        lo = b + hh * g_of_force(F_lim, a)
-        hi = b + hh * g_of_force(-F_lim, a)
-        w0 = jnp.clip(w_guess, lo, hi)
-        w, _, _, _ = lockstep_while(step, (w0, lo, hi, jnp.zeros(w0.shape, bool)),
-                                    (a, b, hh), iterations)
-        return w
+        return b + hh * g_of_force(F_lim, a), b + hh * g_of_force(-F_lim, a)
 
-    @solved.defjvp
-    def _solved_jvp(primals, tangents):
-        # Implicit function theorem at the solution: r(w(p), p) = 0, so
-        # w' = -(dr/dp p') / (dr/dw). Nothing of the loop is differentiated, and a forward
-        # pass that is not differentiated evaluates no tyre beyond the loop's own.
-        a, b, hh, w_guess = primals
-        t_a, t_b, t_h, _ = tangents
-        # Named for the rollout's checkpoint policy: reverse mode keeps the solution instead
-        # of running the loop again when it recomputes an interval.
-        w = checkpoint_name(solved(a, b, hh, w_guess), SOLVED)
-        _, dr_dw = jax.jvp(lambda x: residual(x, a, b, hh), (w,), (jnp.ones_like(w),))
-        _, dr_dp = jax.jvp(lambda a_, b_, h_: residual(w, a_, b_, h_), (a, b, hh),
-                           (t_a, t_b, t_h))
-        return w, -dr_dp / dr_dw
-
-    return solved(args, base, h, guess)
+    return safeguarded_newton(residual, bracket, (args, base, h), guess, iterations)
 
 
 def _forces(params, kin, law, command, omega, classic):
@@ -167,21 +122,21 @@ def _implicit_stage(params, ref, terrain, law, command, q, qbd_explicit, base, h
     leave 8e-6 of relative error where 1 ms itself leaves 1.2e-5, while three sweeps from a
     zero stage-2 guess (the earlier scheme) left 2.2e-5 and two 2.5e-4; on the stiff
     force-loop case from rest, 8e-9 (three from zero: 1.1e-7).
-    Returns (omega, omega', qbd, kin, `model.factor4` of M, reaction acceleration).
+    Returns (omega, omega', qbd, kin, `linalg.factor4` of M, reaction acceleration).
     """
     qbd = qbd_explicit + h * react_guess
     # The chassis block only: a full state assembled from qbd and the guess would be split
     # again inside, a concatenate and a split more for reverse mode to transpose.
     kin = model.chassis_kinematics(params, ref, terrain, jnp.split(q, [4])[0], qbd,
                                    contact_guess)
-    Mf = model.factor4(model.mass_matrix(params, kin))
+    Mf = linalg.factor4(model.mass_matrix(params, kin))
 
     def sweep(carry, iterations):
         omega, _, _, kin = carry
         omega = solve_spin(params, kin, law, command, base, h, omega, classic, iterations)
         spin_acc = (omega - base) / h
         F = model.tyre_traction(params, kin, omega, classic)
-        react = model.spd_solve4(Mf, _spin_dependent_forces(params, kin, F, spin_acc))
+        react = linalg.spd_solve4(Mf, _spin_dependent_forces(params, kin, F, spin_acc))
         kin = model.with_rates(params, kin, qbd_explicit + h * react)
         return omega, spin_acc, react, kin
 
@@ -207,14 +162,14 @@ def _slow_acceleration(params, kin, Mf, tau_arm):
     """Chassis acceleration from the forces that do not depend on the spin rates: struts,
     gravity, Coriolis terms and the arm motor."""
     Q = model.strut_forces(kin) + model.motor_forces(jnp.zeros((2,), kin.pos.dtype), tau_arm)
-    return model.spd_solve4(Mf, Q - model.bias_forces(params, kin))
+    return linalg.spd_solve4(Mf, Q - model.bias_forces(params, kin))
 
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class StepStart:
     """What a step evaluates at the state it starts from and does not depend on the command or
-    the spin rates: the kinematics and the factored mass matrix (`model.factor4`). A step
+    the spin rates: the kinematics and the factored mass matrix (`linalg.factor4`). A step
     returns the next one, computed at the new state by its last stage (`imex_step_from`)."""
 
     kin: model.Kinematics
@@ -224,7 +179,7 @@ class StepStart:
 def imex_start(params, ref, terrain, state: State) -> StepStart:
     """The `StepStart` of a state, evaluated from scratch."""
     kin = model.kinematics(params, ref, terrain, state.q, state.qd)
-    return StepStart(kin, model.factor4(model.mass_matrix(params, kin)))
+    return StepStart(kin, linalg.factor4(model.mass_matrix(params, kin)))
 
 
 def imex_step(params, ref, terrain, law, command, state: State, dt, classic: bool = False) -> State:
@@ -265,9 +220,9 @@ def imex_step_from(params, ref, terrain, law, command, state: State, start: Step
     # (with no spin acceleration). Its error is what changes over h, not the whole reaction,
     # so two sweeps converge the coupling (see `_implicit_stage`).
     F1 = model.tyre_traction(params, kin1, w_n, classic)
-    r1 = model.spd_solve4(Mf1, _spin_dependent_forces(params, kin1, F1, jnp.zeros_like(w_n)))
+    r1 = linalg.spd_solve4(Mf1, _spin_dependent_forces(params, kin1, F1, jnp.zeros_like(w_n)))
     dq1 = qd
-    p1 = model.unstack(kin1.pos)
+    p1 = linalg.unstack(kin1.pos)
     W_x1, X_n = jnp.stack([p1[4], p1[6]]), jnp.split(q, [1])[0]
 
     # Stages 2 and 3 have one structure; a two-iteration scan traces it once (half the
@@ -301,7 +256,7 @@ def imex_step_from(params, ref, terrain, law, command, state: State, start: Step
     init = (dq1, a1, r1, w_n, w_n, start)
     (dq3, _, _, _, _, start3), qs = jax.lax.scan(stage, init, coeffs, unroll=unroll)
     # Stage 3 is the new state (both tableaus are stiffly accurate).
-    return State(model.unstack(qs)[1], dq3), start3
+    return State(linalg.unstack(qs)[1], dq3), start3
 
 
 def rates(params, ref, terrain, law, command, state: State, classic: bool = False):

@@ -21,11 +21,12 @@ import jax
 import jax.numpy as jnp
 from jax.ad_checkpoint import checkpoint_name
 
+from ..linalg import entries, small_sum, solve_spd4, unstack, vecmat
 from ..newton import SOLVED
-from .params import Params
 from ..terrain import Terrain, friction_scale, height, height_taylor
 from ..trig import cos_sin
 from ..tyre import longitudinal_force
+from .params import Params
 
 # Terrain reads that place the expansion point of the terrain at each contact
 # (local_terrain): the first at the strut's attach point, each later one at the contact on
@@ -145,56 +146,6 @@ def strut_lengths_and_points(params: Params, ref: StaticRef, local, qb):
     W_z = A_z - l * ca
     return jnp.stack([X, z_c, X + half_arm * jnp.cos(b), z_c + half_arm * jnp.sin(b),
                       W_x[0], W_z[0], W_x[1], W_z[1], l[0], l[1]])
-
-
-def unstack(x, axis: int = 0):
-    """The entries of x along axis, as a list (jnp.split, then squeeze). Unlike indexing
-    x[i] one entry at a time, whose reverse mode pads every entry's cotangent to x's full
-    shape and adds the pads up, split transposes to one concatenate."""
-    n = x.shape[axis]
-    return [jnp.squeeze(p, axis) for p in jnp.split(x, n, axis=axis)]
-
-
-def entries(A):
-    """The entries of a matrix A (last two axes) as nested lists of scalars, A[i][j], by one
-    split (see `unstack`)."""
-    n, m = A.shape[-2:]
-    flat = unstack(A.reshape(A.shape[:-2] + (n * m,)), -1)
-    return [flat[i * m:(i + 1) * m] for i in range(n)]
-
-
-def matvec(A, x):
-    """A @ x written out term by term: under vmap XLA's CPU backend turns a batch of tiny
-    matrix products into batched dot calls that do not fuse with their neighbours (the mass
-    matrix's einsum alone took 11% of a step); elementwise terms fuse."""
-    return sum(a * xj for a, xj in zip(unstack(A, -1), unstack(x)))
-
-
-def vecmat(x, A):
-    """x @ A written out term by term (see `matvec`)."""
-    return sum(xi * a for xi, a in zip(unstack(x), unstack(A)))
-
-
-def small_sum(x, axis: int = 0):
-    """Sum over a short axis written out term by term: under vmap XLA's CPU backend hands
-    every reduction to a YNNPACK kernel, which took 20-36 us to add the two wheels' terms of
-    a batch of 2048 rovers, where the same add fused with its neighbours takes about 2 us
-    (nine such sums were 11% of an open-loop step)."""
-    parts = unstack(x, axis)
-    return sum(parts[1:], parts[0])
-
-
-def small_matmul(A, B):
-    """A @ B for small matrices or vectors, written out term by term (see `matvec`): under
-    vmap one batched 3x4 by 4x4 product ran at 0.8 us a rover, 18% of the kernel time of a
-    closed-loop step on one CPU device, where the same terms fuse with their neighbours."""
-    if A.ndim == 1 and B.ndim == 1:
-        return sum(a * b for a, b in zip(unstack(A), unstack(B)))
-    if B.ndim == 1:
-        return matvec(A, B)
-    if A.ndim == 1:
-        return vecmat(A, B)
-    return sum(a[:, None] * b[None, :] for a, b in zip(unstack(A, 1), unstack(B)))
 
 
 def _smooth_positive(x, eps=_LIFTOFF_EPS):
@@ -473,67 +424,6 @@ def motor_forces(torques, tau_arm):
 def generalized_forces(params: Params, kin: Kinematics, traction, torques, tau_arm):
     """(4,) Q_b from struts, tyre tractions, motor reactions and the arm motor."""
     return strut_forces(kin) + traction_forces(kin, traction) + motor_forces(torques, tau_arm)
-
-
-def cholesky4(M):
-    """Unrolled Cholesky factor L (nested lists of scalars) of a symmetric positive definite
-    4x4 matrix, far cheaper than a batched LAPACK call for such tiny matrices, with the
-    reciprocals 1 / L_ii in place of its diagonal: the substitutions then multiply. XLA's
-    CPU backend does not copy a division into each of its consumers' fused loops, so every
-    division was a loop of its own."""
-    n = 4
-    M = entries(M)
-    Lm = [[None] * n for _ in range(n)]
-    for i in range(n):
-        for j in range(i + 1):
-            s = M[i][j] - sum(Lm[i][k] * Lm[j][k] for k in range(j))
-            Lm[i][j] = 1.0 / jnp.sqrt(s) if i == j else s * Lm[j][j]
-    return Lm
-
-
-def cho_solve4(Lm, b):
-    """M^-1 b from `cholesky4(M)` (forward and back substitution)."""
-    n = 4
-    b = unstack(b)
-    y = []
-    for i in range(n):
-        y.append((b[i] - sum(Lm[i][k] * y[k] for k in range(i))) * Lm[i][i])
-    x = [None] * n
-    for i in reversed(range(n)):
-        x[i] = (y[i] - sum(Lm[k][i] * x[k] for k in range(i + 1, n))) * Lm[i][i]
-    return jnp.stack(x)
-
-
-def factor4(M):
-    """(M, its Cholesky factor): what `spd_solve4` solves with, factored once for several
-    right-hand sides."""
-    return M, cholesky4(M)
-
-
-@jax.custom_jvp
-def _spd_solve4(M, Lm, b):
-    return cho_solve4(Lm, b)
-
-
-@_spd_solve4.defjvp
-def _spd_solve4_jvp(primals, tangents):
-    (M, Lm, b), (dM, _, db) = primals, tangents
-    x = cho_solve4(Lm, b)
-    return x, cho_solve4(Lm, db - matvec(dM, x))
-
-
-def spd_solve4(factor, b):
-    """M^-1 b for factor = `factor4(M)` (M symmetric positive definite 4x4).
-
-    Its derivative is M^-1 (b' - M' x), taken through M and not through the factorisation:
-    reverse mode then meets two substitutions and a rank-one product instead of the
-    transposed square roots and divisions of the factor and of both substitutions."""
-    M, Lm = factor
-    return _spd_solve4(M, Lm, b)
-
-
-def solve_spd4(M, b):
-    return spd_solve4(factor4(M), b)
 
 
 def spin_reaction_force(params: Params, spin_acceleration):

@@ -6,6 +6,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from .. import linalg
 from ..logs import PLANAR_INPUTS, PLANAR_OUTPUTS, PLANAR_SENSORS
 from ..rovers import RoverModel, Tuning, register
 from ..terrain import Terrain
@@ -59,7 +60,7 @@ def _accelerometer(params: Params, ref: StaticRef, kin, q, traction, torques, ta
     else:
         rhs = (model.generalized_forces(params, kin, traction, torques, tau_arm)
                - model.bias_forces(params, kin))
-        qbdd = model.spd_solve4(Mf, rhs)
+        qbdd = linalg.spd_solve4(Mf, rhs)
     ax, az = qbdd[0], qbdd[1] + params.g
     a = ref.theta0 + q[2]
     c, s = jnp.cos(a), jnp.sin(a)

@@ -40,14 +40,13 @@ returns its partial state (the last accepted iterate), marked `finished=False`.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import time
 
 import numpy as np
 
-from . import fit as fit_mod
-from .solvers import SolveResult
+from identify import fit as fit_mod
+from identify.solvers import SolveResult
 
 # Our solver's stopping tests (identify.solvers.levenberg_marquardt); gtol is SciPy's default.
 # SciPy's defaults (ftol = xtol = 1e-8) do not change the outcome on the 3 s test log: trf
@@ -100,7 +99,7 @@ def _problem_of(fn, depth: int = 3):
                 return _problem_of(obj, depth - 1)
             except RuntimeError:
                 continue
-    raise RuntimeError("identify.baseline: cannot find the Problem behind fit_logs' "
+    raise RuntimeError("bench.identify_baseline: cannot find the Problem behind fit_logs' "
                        "residual function (fit.py changed?)")
 
 
@@ -232,7 +231,7 @@ def fit_logs_scipy(logs, jac: str = "sparse", max_seconds: float | None = None,
         x = stop.x
     seconds = time.perf_counter() - t0
     if solver.calls == 0:
-        raise RuntimeError("identify.baseline: fit_logs never called the replaced solver "
+        raise RuntimeError("bench.identify_baseline: fit_logs never called the replaced solver "
                            "(fit.py changed?): the result would not be a SciPy fit")
     problem = solver.problem
     if finished:
@@ -251,27 +250,16 @@ def fit_logs_scipy(logs, jac: str = "sparse", max_seconds: float | None = None,
 # -- the default fit, as `rover-jax identify` runs it with no arguments ------------------------
 
 def default_fit_kwargs() -> dict:
-    """fit_logs keyword arguments of `rover-jax identify` with no options (from the
-    command line's own defaults, so they follow rover_jax/cli/identify.py)."""
-    from rover_jax.planar import params as params_mod
+    """fit_logs keyword arguments of `rover-jax identify` with no options."""
+    from identify.fit import COMMAND_DEFAULTS
+    from rover_jax.planar import PLANAR
 
-    from rover_jax.cli import identify as cli
-
-    parser = argparse.ArgumentParser()
-    cli.add_parser(parser.add_subparsers())
-    args = parser.parse_args(["identify"])
-    fit = tuple(s.strip() for s in args.fit.split(",") if s.strip())
-    return dict(fit=fit, preset=args.preset, overrides=params_mod.parse_assignments(args.set),
-                init=params_mod.parse_assignments(args.init), terrain=args.terrain,
-                dt=args.dt, segment_seconds=args.segment, method=args.method,
-                max_iter=args.max_iter, holdout=args.holdout)
+    return dict(COMMAND_DEFAULTS, fit=PLANAR.identification.default_fit, overrides={}, init={})
 
 
 def example_log(seconds: float | None = None):
     """The example log shipped with the package, optionally only its first `seconds`."""
-    from rover_jax.logs import Log, read_log
-
-    from rover_jax.cli.identify import example_log_path
+    from rover_jax.logs import Log, example_log_path, read_log
 
     log = read_log(example_log_path())
     if seconds is None:
