@@ -1,4 +1,5 @@
-"""`rover_jax.newton.lockstep_while`: a while loop that vmap runs in lockstep over the batch."""
+"""`rover_jax.newton`: `lockstep_while`, a while loop that vmap runs in lockstep over the batch,
+and `safeguarded_newton`, the root finder of both rovers' spin solves."""
 
 from __future__ import annotations
 
@@ -82,3 +83,45 @@ def test_spin_solve_batched_equals_each_rover_alone():
     alone = jnp.stack([jax.jit(solve)(x) for x in qs])
     np.testing.assert_allclose(np.asarray(batched), np.asarray(alone), rtol=1e-12, atol=1e-12)
     assert float(jnp.min(jnp.abs(batched - qs[:, 10:12]))) > 1e-4  # the solves moved the rates
+
+
+def _saturating(w, a):
+    """An increasing residual that saturates like a tyre: w - b - h tanh(k (v - w))."""
+    b, h, k, v = a
+    return w - b - h * jnp.tanh(k * (v - w))
+
+
+def _solve_saturating(a, guess):
+    from rover_jax.newton import safeguarded_newton
+
+    return safeguarded_newton(_saturating, lambda a_: (a_[0] - a_[1], a_[0] + a_[1]), a, guess,
+                              60)
+
+
+def test_safeguarded_newton_solves_a_saturating_residual_alone_and_batched():
+    """The root finder of both rovers' spin solves: from starts on the saturated branch (where
+    plain Newton alternates between the bracket's ends) it reaches the root, and under vmap
+    each lane's result is what it is alone (to the rounding of another compiled program)."""
+    rng = np.random.default_rng(0)
+    a = tuple(jnp.asarray(x) for x in (rng.uniform(-1, 1, 9), rng.uniform(0.5, 2.0, 9),
+                                       10.0 ** rng.uniform(0, 4, 9), rng.uniform(-1, 1, 9)))
+    guess = a[0] + 0.99 * a[1] * jnp.sign(rng.uniform(-1, 1, 9))  # far out, saturated
+    batched = np.asarray(jax.jit(jax.vmap(_solve_saturating))(a, guess))
+    one = jax.jit(_solve_saturating)
+    alone = np.array([float(one(tuple(x[i] for x in a), guess[i])) for i in range(9)])
+    np.testing.assert_allclose(batched, alone, rtol=1e-14, atol=0)
+    assert np.max(np.abs(np.asarray(_saturating(jnp.asarray(batched), a)))) < 1e-12
+
+
+def test_safeguarded_newton_derivative_is_the_implicit_one():
+    """Its JVP (the implicit function theorem at the root) against central differences of
+    the solved root, in every argument."""
+    a = (jnp.asarray(0.3), jnp.asarray(1.2), jnp.asarray(30.0), jnp.asarray(0.4))
+    guess = jnp.asarray(0.0)
+    grads = jax.grad(lambda a_: _solve_saturating(a_, guess))(a)
+    for i, g in enumerate(grads):
+        eps = 1e-6 * max(1.0, abs(float(a[i])))
+        up = tuple(x + eps if j == i else x for j, x in enumerate(a))
+        down = tuple(x - eps if j == i else x for j, x in enumerate(a))
+        fd = (float(_solve_saturating(up, guess)) - float(_solve_saturating(down, guess))) / (2 * eps)
+        np.testing.assert_allclose(float(g), fd, rtol=1e-6, atol=1e-9)

@@ -93,14 +93,17 @@ def _stage_solve(p, ref, terrain, law, command, q, acc, base, h, guess, load_tra
     w_hi = base_sg[3:] + h_sg * spin_rate_of_force(-F_lim)
 
     def spin_residual(w, sa):
-        V, V_l, _, _ = sa
-        F_x, _ = model.tyre_forces(p_sg, V, V_l, w, F_z_sg, mu_sg, classic)
-        return w - base_sg[3:] - h_sg * spin_rate_of_force(F_x)
+        # Every traced value comes in through sa: the solver's loop is batched by a rule of
+        # its own, which sees only its arguments.
+        V, V_l, _, _, p_, F_z_, mu_, base_w, h_, law_, cmd_ = sa
+        F_x, _ = model.tyre_forces(p_, V, V_l, w, F_z_, mu_, classic)
+        rate = (law_.wheel_torques(cmd_, F_x) - model.radii(p_) * F_x) / model.spin_inertias(p_)
+        return w - base_w - h_ * rate
 
     def spins(v, w_guess, iterations):
         V, V_l = model.wheel_velocities(p_sg, yaw_sg, v, delta_sg)
-        return safeguarded_newton(spin_residual, lambda sa: sa[2:], (V, V_l, w_lo, w_hi),
-                                  w_guess, iterations)
+        sa = (V, V_l, w_lo, w_hi, p_sg, F_z_sg, mu_sg, base_sg[3:], h_sg, law_sg, cmd_sg)
+        return safeguarded_newton(spin_residual, lambda sa: sa[2:4], sa, w_guess, iterations)
 
     a, b = model.wheel_positions(p_sg)
     F_sum = jnp.sum(F_lim)
