@@ -1,7 +1,7 @@
 """Logs prepared for a fit: multiple-shooting segments as stacked arrays.
 
 Every log is cut into segments of `segment_samples` sample intervals. A segment starts from
-its own estimated state (the rover's `state_size` numbers, rover_jax/planar/identification.py: for the planar
+its own estimated state (the rover's `identification.state_size` numbers: for the planar
 rover q_b, q_b', wheel spin rates), replays the log's inputs with zero-order hold over each
 sample interval (`substeps` integrator steps per interval, so samples are compared at their
 own times, uniform or not) and is compared with the measurements at every sample it

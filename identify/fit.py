@@ -2,7 +2,7 @@
 
 Written once for every rover: what differs between the planar and the four-wheel rover
 (model, parameter names, segment state, initial-state guesses, continuity scales, input and
-measured columns, default --fit) is the rover's description in rover_jax/planar/identification.py.
+measured columns, default --fit) is the rover model's `identification` (rover_jax/rovers.py).
 
 1. Cut every log into multiple-shooting segments whose initial states are unknowns too
    (so a poor parameter guess cannot make a long rollout diverge), guessed from the
@@ -33,7 +33,6 @@ import numpy as np
 from rover_jax import rovers
 from rover_jax.logs import Log
 from rover_jax.parameters import ParameterError
-from rover_jax.planar import PLANAR
 from rover_jax.rovers import RoverModel
 from rover_jax.signals import (
     autocorrelation,
@@ -61,7 +60,6 @@ from .solvers import (
 from .uncertainty import Uncertainty, gauss_newton_uncertainty
 from .verdict import Verdict, judge
 
-DEFAULT_FIT = PLANAR.identification.default_fit  # each rover has its own
 # What `rover-jax identify` runs with no options (its command line takes its defaults from
 # here): besides the rover's default --fit, these keyword arguments of `fit_logs`.
 COMMAND_DEFAULTS = dict(preset="paper", terrain="flat", dt=1e-3, segment_seconds=0.5,

@@ -3,7 +3,7 @@
 Unknowns: theta = log(p / p_ref) for every fitted physical parameter (positivity by
 construction; the model never sees a negative stiffness), value / scale for a sensor's
 offset or delay (identify/sensors.py) and the N initial states of every segment (N =
-the rover's `state_size`, rover_jax/planar/identification.py; 10 for both rovers).
+the rover's `identification.state_size`; 10 for both rovers).
 Residuals: (model - measurement) / sigma for every counted sample and channel, and the
 continuity mismatch (next segment's start - this segment's end) / continuity scale.
 
@@ -53,7 +53,7 @@ def _segment_outputs(theta, states, ref_values, base, terrains, inputs, u_sample
         scale = (1.0 + current * (kt - 1.0))[:, None, :]
         inputs = Inputs(t=inputs.t, dt=inputs.dt, u=inputs.u * scale)
         u_sample = u_sample * scale
-    model = rover.fit_rollout()
+    model, ident = rover.fit_rollout(), rover.identification
     ref = model.reference(params)
     law = model.default_law()
 
@@ -63,15 +63,15 @@ def _segment_outputs(theta, states, ref_values, base, terrains, inputs, u_sample
         # were 30% of the Jacobian's program). Each sample is measured under its own log
         # row's command (the one held from that sample on), as the simulator writes a row:
         # the four-wheel tyre forces depend on the steering angle at that instant.
-        end, _, ends = rollout(params, terrain, rover.identification.state_from_vector(x0), inp, law=law,
-                               substeps=substeps, scheme=scheme, record=_keep_state, ref=ref,
-                               rover=model)
+        start = ident.state_from_vector(x0)
+        end, _, ends = rollout(params, terrain, start, inp, law=law, substeps=substeps,
+                               scheme=scheme, record=_keep_state, ref=ref, rover=model)
         states = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]),
-                                        rover.identification.state_from_vector(x0), ends)
+                                        start, ends)
         rec = jax.vmap(lambda s, u: model.measurements(params, ref, terrain, law, u, s))(
             states, u_s)
         pred = jnp.stack([rec[c] for c in channels], -1)
-        return pred, rover.identification.vector_from_state(end)
+        return pred, ident.vector_from_state(end)
 
     # Each device rolls out its own segments (rover_jax.devices.per_device).
     segments = per_device(jax.vmap(one, in_axes=(None, None, 0, 0, 0, 0)),

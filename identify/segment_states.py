@@ -9,7 +9,7 @@ to absorb a few grossly wrong segments. So before the parameters move, each segm
 states are fitted to its own samples with the parameters held: S small independent
 least-squares problems (no continuity rows), each with its own Levenberg-Marquardt damping,
 all segments rolled out together in the compiled programs of the fit. From several candidate
-guesses per segment (rover_jax/planar/identification.py: say, a wheel rolling or spinning as measured) the
+guesses per segment (the rover's `identification`: say, a wheel rolling or spinning as measured) the
 one that explains the segment best is kept. The same solve refits held-out segments for
 validation and restarts segments that a fit left in a wrong basin.
 """

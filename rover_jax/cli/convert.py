@@ -21,7 +21,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--topics", metavar="MAP.json", default=None,
                    help="which topic and field gives each column (default: the common "
                         "case of rover_jax/bags.py DEFAULT_TOPICS)")
-    p.add_argument("--rover", choices=("planar", "four-wheel"), default="planar")
+    p.add_argument("--rover", choices=rovers.names(), default="planar")
     p.add_argument("--out", metavar="FILE", required=True, help="log to write: "
                    + ", ".join(LOG_FORMATS))
     p.add_argument("--quiet", action="store_true", help="no summary line")

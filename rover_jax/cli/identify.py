@@ -43,7 +43,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--topics", metavar="MAP.json", default=None,
                    help="for ROS bags: which topic and field gives each column (default: the "
                         "common case, rover_jax/bags.py DEFAULT_TOPICS)")
-    p.add_argument("--rover", choices=("planar", "four-wheel"), default=None,
+    p.add_argument("--rover", choices=rovers.names(), default=None,
                    help="rover model that made the logs (default: what the logs' metadata "
                         "says, else planar); four-wheel: the general-motion rover of "
                         "docs/model.md 9")

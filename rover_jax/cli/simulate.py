@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import rovers
 from ..errors import UsageError
 from ..extras import require
 from ..logs import (
@@ -89,7 +90,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                "(LEVEL 0.01 = 1%); the per-column std is written to the metadata 'noise_std'. "
                "Inputs and t are never noisy.",
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--rover", choices=("planar", "four-wheel"), default="planar",
+    p.add_argument("--rover", choices=rovers.names(), default="planar",
                    help="rover model (default: planar; four-wheel: the general-motion rover of "
                         "docs/model.md 9, open-loop torques and steering, see "
                         "rover_jax/simulate_four_wheel.py for its --excite program)")

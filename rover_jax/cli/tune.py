@@ -17,7 +17,7 @@ from ..extras import figures_wanted, require
 
 
 def _common(p: argparse.ArgumentParser, gains: bool = True) -> None:
-    p.add_argument("--rover", choices=("planar", "four-wheel"), default="planar",
+    p.add_argument("--rover", choices=rovers.names(), default="planar",
                    help="planar (docs/model.md 1-8) or four-wheel (docs/model.md 9: task X, Y, "
                         "yaw; four force loops; flat ground of varying friction)")
     p.add_argument("--scenario", default="short",

@@ -83,22 +83,20 @@ def _stage_solve(p, ref, terrain, law, command, q, acc, base, h, guess, load_tra
 
     a_sg = jax.lax.stop_gradient(args)
     p_sg, F_z_sg, mu_sg, yaw_sg, delta_sg, law_sg, cmd_sg, base_sg, h_sg = a_sg
-    R_sg, J_sg = model.radii(p_sg), model.spin_inertias(p_sg)
     F_lim = mu_sg * F_z_sg
 
-    def spin_rate_of_force(F):
-        return (law_sg.wheel_torques(cmd_sg, F) - R_sg * F) / J_sg
+    def spin_rate_of_force(F, p_, law_, cmd_):
+        return (law_.wheel_torques(cmd_, F) - model.radii(p_) * F) / model.spin_inertias(p_)
 
-    w_lo = base_sg[3:] + h_sg * spin_rate_of_force(F_lim)
-    w_hi = base_sg[3:] + h_sg * spin_rate_of_force(-F_lim)
+    w_lo = base_sg[3:] + h_sg * spin_rate_of_force(F_lim, p_sg, law_sg, cmd_sg)
+    w_hi = base_sg[3:] + h_sg * spin_rate_of_force(-F_lim, p_sg, law_sg, cmd_sg)
 
     def spin_residual(w, sa):
         # Every traced value comes in through sa: the solver's loop is batched by a rule of
         # its own, which sees only its arguments.
         V, V_l, _, _, p_, F_z_, mu_, base_w, h_, law_, cmd_ = sa
         F_x, _ = model.tyre_forces(p_, V, V_l, w, F_z_, mu_, classic)
-        rate = (law_.wheel_torques(cmd_, F_x) - model.radii(p_) * F_x) / model.spin_inertias(p_)
-        return w - base_w - h_ * rate
+        return w - base_w - h_ * spin_rate_of_force(F_x, p_, law_, cmd_)
 
     def spins(v, w_guess, iterations):
         V, V_l = model.wheel_velocities(p_sg, yaw_sg, v, delta_sg)
