@@ -1,9 +1,9 @@
 """`rover-jax simulate --rover four-wheel`: the general-motion rover open-loop, one log.
 
 Same log layout, schedule, chunked jitted rollout and metadata as the planar run
-(rover_jax/cli/simulate.py, whose helpers this reuses): row k holds the measured outputs at t_k
-and the inputs (torque_fl.., steer_fl..) held from t_k to t_{k+1}; the sidecar carries the
-true four-wheel parameters under "parameters" and "truth".
+(rover_jax/cli/simulate_planar.py; both use rover_jax/cli/recording.py): row k holds the
+measured outputs at t_k and the inputs (torque_fl.., steer_fl..) held from t_k to t_{k+1}; the
+sidecar carries the true four-wheel parameters under "parameters" and "truth".
 
 The rover moves in the horizontal plane, so the terrain's height profile is meaningless to it;
 only `flat` is accepted (its friction scale would be honoured by the model).
@@ -81,9 +81,12 @@ def _numbers(option: str, text: str, n: int, names: str) -> tuple[float, ...]:
     return values
 
 
-def run_four_wheel(args) -> int:
-    """The four-wheel branch of `rover-jax simulate` (argument checks common to both rovers
-    have run already)."""
+OWN_OPTIONS = ("steer",)
+
+
+def run(args) -> int:
+    """The four-wheel program of `rover-jax simulate` (the checks common to every rover have
+    run already)."""
     overrides = parse_assignments(args.set)
     params = preset(args.preset, overrides, dtype=jnp.float64)
     dt = float(args.dt)

@@ -19,8 +19,8 @@ API (wheel order fl, fr, rl, rr everywhere):
   log channels x, y, yaw, vx, vy, yaw_rate, omega_*, fx_*, fy_*, fz_*, torque_*, steer_*.
 - physics: `model.evaluate` (tyre forces, torques, accelerations), `model.rates`,
   `model.kinetic_energy`, `model.power_terms`, `model.wheel_velocities`.
-- command line: `rover-jax simulate --rover four-wheel` (`simulate.py`: --excite program,
-  --torque T_FL,T_FR,T_RL,T_RR with --steer D_F,D_R, --inputs LOG replay) and
+- command line: `rover-jax simulate --rover four-wheel` (rover_jax/cli/simulate_four_wheel.py:
+  --excite program, --torque T_FL,T_FR,T_RL,T_RR with --steer D_F,D_R, --inputs LOG replay) and
   `rover-jax identify --rover four-wheel LOG` (each rover's identification.py).
 
 - `rover-jax tune / sweep / montecarlo --rover four-wheel` (its `rovers.Tuning`).
