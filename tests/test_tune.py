@@ -73,12 +73,12 @@ def test_a_non_finite_rollout_spoils_only_its_own_gradient(tuned):
     what they are without it (same compiled program as the tuning: batch 8)."""
     from tune.tuning import _grad_fn
 
-    grad_fn = _grad_fn(SC, None, "diagonal")
+    grad_fn = _grad_fn(SC, None, "diagonal", tuple(jax.local_devices()))
     theta = transforms.init(C.paper_gains(batch.DTYPE), "diagonal")
     train = scenarios.terrain_batch(SC.terrain, 0, 8)
     poisoned = dataclasses.replace(train, heights=train.heights.at[3].set(jnp.nan))
-    (J, _), g = grad_fn(theta, P, train)
-    (J_bad, _), g_bad = grad_fn(theta, P, poisoned)
+    (J, _, _), g = grad_fn(theta, P, train)
+    (J_bad, _, _), g_bad = grad_fn(theta, P, poisoned)
     rows = np.array([i for i in range(8) if i != 3])
     leaves, leaves_bad = jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(g_bad)
     assert np.all(np.isfinite(np.asarray(J))) and all(np.all(np.isfinite(l)) for l in leaves)

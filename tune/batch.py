@@ -1,5 +1,5 @@
 """Batched closed-loop evaluation: one jitted, vmapped rollout over (gains, params, terrain),
-sharded over the local devices.
+sharded over the local devices (or, in a run of several processes, over all of theirs).
 
 Every leaf of the three pytrees carries the batch axis, so the same compiled function serves
 tuning's validation (one gain set broadcast), a sweep (many gain sets, one parameter set) and
@@ -8,7 +8,9 @@ a 1-D Mesh over all local devices named "batch", the inputs `device_put` with
 NamedSharding(mesh, P("batch")), and the vmapped rollout runs under `jax.shard_map`, each
 device on its own slice (plain jit partitioning would make the Newton loops' convergence
 test global, one cross-device meeting per iteration); the batch is padded to a multiple of
-the device count (padding repeats the first sample and is cut off).
+the device count (padding repeats the first sample and is cut off). Over several processes
+(rover_jax.distributed) every process builds the same host batch, places its own devices'
+slices, and gets the whole result back.
 """
 
 from __future__ import annotations
@@ -20,11 +22,10 @@ import jax.numpy as jnp
 import numpy as np
 
 # The one compilation cache, under the name the notebooks and tests call it by here.
+from rover_jax import distributed
 from rover_jax.devices import (
-    batch_mesh,
     enable_compilation_cache,  # noqa: F401
     per_device,
-    shard_batch,
 )
 from rover_jax.planar import controller as C
 
@@ -69,11 +70,11 @@ def one_rollout(scenario: Scenario, cfg: ObjectiveConfig | None, gains: C.Gains,
 
 
 @functools.lru_cache(maxsize=None)
-def _batched(scenario: Scenario, cfg: ObjectiveConfig, keep_x: bool, sharded: bool = False):
-    """jit(vmap) of one rollout over (gains, params, terrain); sharded: each local device runs
+def _batched(scenario: Scenario, cfg: ObjectiveConfig, keep_x: bool, devices: tuple | None):
+    """jit(vmap) of one rollout over (gains, params, terrain); with devices, each of them runs
     its slice of the batch (`rover_jax.devices.per_device`)."""
     one = jax.vmap(functools.partial(one_rollout, scenario, cfg, keep_x=keep_x))
-    return jax.jit(per_device(one, (True, True, True)) if sharded else one)
+    return jax.jit(per_device(one, (True, True, True), list(devices)) if devices else one)
 
 
 def _pad(tree, n_to: int):
@@ -85,11 +86,14 @@ def _pad(tree, n_to: int):
 
 
 def evaluate(scenario: Scenario, gains, params, terrain, *, cfg: ObjectiveConfig | None = None,
-             keep_x: bool = True, sharded: bool | None = None) -> dict:
+             keep_x: bool = True, sharded: bool | None = None,
+             across_processes: bool = False) -> dict:
     """Per-rollout metrics (NumPy, leading batch axis) of a batch. gains and params may be
-    unbatched (broadcast to the terrain batch). sharded: split over the local devices
-    (default: when there is more than one). keep_x: return the task records x, x_d too
-    (on by default, so tune, sweep and montecarlo share one compiled function)."""
+    unbatched (broadcast to the terrain batch). sharded: split over the devices (default:
+    when there is more than one). across_processes: the devices of every process of the
+    run, each process passing the same batch and getting the whole result (default: this
+    process's own). keep_x: return the task records x, x_d too (on by default, so tune,
+    sweep and montecarlo share one compiled function)."""
     n = batch_size(terrain)
     leaves = lambda t: jax.tree_util.tree_leaves(t)[0]
     if jnp.ndim(gains.M_des) == 2 and jnp.ndim(gains.K_F) == 1:
@@ -97,10 +101,11 @@ def evaluate(scenario: Scenario, gains, params, terrain, *, cfg: ObjectiveConfig
     if jnp.ndim(leaves(params)) == 0:
         params = broadcast(params, n)
     args = (cast(gains), cast(params), cast(terrain))
-    devices = jax.local_devices()
+    mesh = distributed.global_mesh(across_processes)
+    devices = tuple(mesh.devices.flat)
     sharded = len(devices) > 1 if sharded is None else sharded
     if sharded:
         padded = -(-n // len(devices)) * len(devices)
-        args = shard_batch(tuple(_pad(a, padded) for a in args), batch_mesh(devices))
-    out = _batched(scenario, cfg, keep_x, bool(sharded))(*args)
-    return {k: np.asarray(v)[:n] for k, v in out.items()}
+        args = distributed.to_global(tuple(_pad(a, padded) for a in args), mesh)
+    out = _batched(scenario, cfg, keep_x, devices if sharded else None)(*args)
+    return {k: v[:n] for k, v in distributed.to_host(out).items()}

@@ -28,7 +28,7 @@ from typing import Callable
 import jax.numpy as jnp
 import numpy as np
 
-from rover_jax import rovers
+from rover_jax import distributed, rovers
 from rover_jax.errors import UsageError
 
 from .batch import DTYPE, evaluate
@@ -113,8 +113,10 @@ def _save_npz(path: str, **arrays) -> None:
 def run_chunks(scenario: Scenario, gains, nominal, vary: dict, *, n: int, seed: int,
                out_dir: str, chunk: int = 256, cfg: ObjectiveConfig | None = None,
                max_chunks: int | None = None, progress: Callable[[str], None] | None = None) -> dict:
-    """Compute the missing chunks (at most max_chunks of them). Returns timing of this call:
-    {computed, skipped, wall_s, rover_steps_per_s}."""
+    """Compute the missing chunks (at most max_chunks of them in each process). Returns
+    timing of this call: {computed, skipped, chunks, done, wall_s, rover_steps_per_s,
+    complete} (computed: by this process; skipped: finished before; done: chunks on disk
+    now; complete: all of them)."""
     if n < 1 or chunk < 1:
         raise UsageError("--n and --chunk must be positive")
     os.makedirs(out_dir, exist_ok=True)
@@ -127,24 +129,23 @@ def run_chunks(scenario: Scenario, gains, nominal, vary: dict, *, n: int, seed: 
         if old.get("fingerprint") != fp:
             raise UsageError(f"{out_dir} holds a Monte Carlo run with other settings "
                              "(seed, n, chunk, vary, gains or scenario); use another --out")
-    else:
+    elif distributed.is_main():
         with open(manifest + ".tmp", "w") as fh:
             json.dump({"fingerprint": fp, "settings": settings}, fh, indent=1)
         os.replace(manifest + ".tmp", manifest)
     n_chunks = -(-n // chunk)
-    finished = sum(os.path.exists(os.path.join(out_dir, f"chunk_{c:05d}.npz"))
-                   for c in range(n_chunks))
+    path = lambda c: os.path.join(out_dir, f"chunk_{c:05d}.npz")  # noqa: E731
+    missing = [c for c in range(n_chunks) if not os.path.exists(path(c))]
+    # Nobody writes a chunk before every process has listed the folder: all see one list.
+    distributed.sync("chunks listed")
+    mine = [missing[i] for i in distributed.share(len(missing))]
+    if max_chunks is not None:
+        mine = mine[:max_chunks]
+    finished = n_chunks - len(missing)
     if finished and progress:
         progress(f"resumed from {finished} finished chunk(s) of {n_chunks} in {out_dir}")
-    computed = skipped = 0
     t0 = time.perf_counter()
-    for c in range(n_chunks):
-        path = os.path.join(out_dir, f"chunk_{c:05d}.npz")
-        if os.path.exists(path):
-            skipped += 1
-            continue
-        if max_chunks is not None and computed >= max_chunks:
-            break
+    for c in mine:
         idx = np.arange(c * chunk, min(n, (c + 1) * chunk))
         lanes = np.arange(c * chunk, (c + 1) * chunk)  # padded: same shape for every chunk
         params = sample_params(nominal, vary, seed, lanes, scenario.rover)
@@ -152,16 +153,18 @@ def run_chunks(scenario: Scenario, gains, nominal, vary: dict, *, n: int, seed: 
         tc = time.perf_counter()
         m = evaluate(scenario, gains, params, terrain, cfg=cfg, keep_x=True)
         m = {k: v[: idx.size] for k, v in m.items()}
-        _save_npz(path, index=idx, **m)
-        computed += 1
+        _save_npz(path(c), index=idx, **m)
         if progress:
             progress(f"chunk {c + 1}/{n_chunks}: samples {idx[0]}-{idx[-1]}, "
                      f"{int(m['failed'].sum())} failed, {time.perf_counter() - tc:.1f} s")
     wall = time.perf_counter() - t0
+    distributed.sync("chunks computed")
+    computed = len(mine)
     steps = computed * chunk * scenario.steps
-    return {"computed": computed, "skipped": skipped, "chunks": n_chunks, "wall_s": wall,
-            "rover_steps_per_s": steps / wall if computed else None,
-            "complete": computed + skipped == n_chunks}
+    done = sum(os.path.exists(path(c)) for c in range(n_chunks))
+    return {"computed": computed, "skipped": finished, "chunks": n_chunks, "done": done,
+            "wall_s": wall, "rover_steps_per_s": steps / wall if computed else None,
+            "complete": done == n_chunks}
 
 
 def load(out_dir: str) -> dict:

@@ -1,5 +1,5 @@
 """Gain sweeps: a grid over one or two gain entries, every (grid point, terrain) pair one
-rollout of a single vmapped batch.
+rollout of a single vmapped batch (split over every process's devices in a run of several).
 
 An axis is `NAME:COORD=LO:HI:N`: NAME one of M_des, K_d, K_p (COORD a task coordinate X,
 theta, z_ee or 0..2: the diagonal entry) or K_F (COORD front/rear/both or 0..1); N values
@@ -132,7 +132,8 @@ def run_sweep(scenario, base: Gains, params, terrain, axes: list[Axis],
     gains_b = Gains(*[jnp.repeat(getattr(G, f), n_t, axis=0) for f in ("M_des", "K_d", "K_p", "K_F")])
     terr_b = type(terrain)(**{f: jnp.tile(getattr(terrain, f), (n_g,) + (1,) * (getattr(terrain, f).ndim - 1))
                               for f in ("x0", "dx", "heights", "mu_scale")})
-    m = evaluate(scenario, gains_b, broadcast(cast(params), n_g * n_t), terr_b, cfg=cfg)
+    m = evaluate(scenario, gains_b, broadcast(cast(params), n_g * n_t), terr_b, cfg=cfg,
+                 across_processes=True)
     shape = tuple(len(a.values) for a in axes)
     per = lambda v: np.asarray(v).reshape(n_g, n_t)
     J = per(m["objective"])

@@ -8,6 +8,12 @@ turning the whole step into NaN: in a grad of the batch mean, its NaN would reac
 other sample's contribution through the shared gains. The iterate with the lowest training
 risk (failure penalties included) is returned, so a step that makes rollouts fail is never
 the answer even though a failed rollout's penalty has no gradient to push back with.
+
+The training batch is split over the devices, each running its own rollouts
+(`rover_jax.devices.per_device`), and in a run of several processes over all of theirs
+(rover_jax.distributed): every process passes the same batch, the weighted sum of the
+per-rollout gradients is one reduction over all devices, and every process takes the same
+step, so all of them hold the same gains throughout.
 """
 
 from __future__ import annotations
@@ -21,7 +27,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from rover_jax import distributed
 from rover_jax.closed_loop import Gains
+from rover_jax.devices import per_device
+from rover_jax.errors import UsageError
 from rover_jax.planar.params import Params
 
 from . import transforms
@@ -39,15 +48,15 @@ class TuneResult(NamedTuple):
 
 
 @functools.lru_cache(maxsize=None)
-def _grad_fn(scenario: Scenario, cfg: ObjectiveConfig, mode: str):
-    """grad_fn(theta, params, terrains) -> ((J (n,), failed (n,)), per-rollout gradients).
+def _grad_fn(scenario: Scenario, cfg: ObjectiveConfig, mode: str, devices: tuple):
+    """grad_fn(theta, params, terrains) -> ((J (n,), failed (n,), finite (n,)), per-rollout
+    gradients), the rollouts split over `devices`.
 
     Each rollout gets its own copy of theta, and the gradient of the sum of the objectives
     with respect to the copies is every rollout's own gradient (the rollouts share nothing):
     reverse mode through the batched rollout rather than a vmap of the per-rollout reverse
-    pass, the same numbers (bit for bit, training batch 8) and each step 1.2-1.4x faster
-    (1.26-1.43 s against 1.67-1.98 s per step, three alternating pairs). A non-finite
-    rollout still spoils only its own row."""
+    pass, the same numbers and faster per step (docs/tune.md). A non-finite rollout still
+    spoils only its own row, which `finite` flags."""
 
     def loss(theta, params, terrain):
         m = one_rollout(scenario, cfg, transforms.to_gains(theta, mode), params, terrain)
@@ -59,12 +68,27 @@ def _grad_fn(scenario: Scenario, cfg: ObjectiveConfig, mode: str):
 
     total_and_grad = jax.value_and_grad(total, has_aux=True)
 
-    def grad_fn(theta, params, terrains):
-        thetas = broadcast(theta, batch_size(terrains))
+    def per_rollout(thetas, params, terrains):
         (_, (J, failed)), g = total_and_grad(thetas, params, terrains)
-        return (J, failed), g
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(l.reshape(l.shape[0], -1)), axis=1)
+                                    for l in jax.tree_util.tree_leaves(g)]), axis=0)
+        return (J, failed, finite), g
+
+    split = per_device(per_rollout, (True, False, True), list(devices))
+
+    def grad_fn(theta, params, terrains):
+        return split(broadcast(theta, batch_size(terrains)), params, terrains)
 
     return jax.jit(grad_fn)
+
+
+@jax.jit
+def _combine(w, usable, g):
+    """sum_i w_i g_i over the rollouts whose gradient is usable (one reduction over all the
+    devices that hold them)."""
+    return jax.tree_util.tree_map(
+        lambda l: jnp.tensordot(w, jnp.where(usable.reshape((-1,) + (1,) * (l.ndim - 1)), l,
+                                             0.0), 1), g)
 
 
 def risk_weights(J, usable, risk: str = "mean", level: float = 0.9):
@@ -97,22 +121,28 @@ def tune_gains(scenario: Scenario, params: Params, gains0: Gains, train_terrain,
     theta = transforms.init(gains0, mode)
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(learning_rate))
     opt_state = opt.init(theta)
-    grad_fn = _grad_fn(scenario, cfg, mode)
+    mesh = distributed.global_mesh()
+    devices = tuple(mesh.devices.flat)
+    n_train = batch_size(train_terrain)
+    if distributed.active() and n_train % len(devices):
+        raise UsageError(f"--train {n_train}: over several processes the training terrains "
+                         f"must be a multiple of the run's {len(devices)} devices")
+    train = distributed.to_global(train_terrain, mesh) if distributed.active() else train_terrain
+    grad_fn = _grad_fn(scenario, cfg, mode, devices)
     history = {k: [] for k in ("step", "risk", "mean", "failures", "dropped", "grad_norm", "wall_s")}
     best = (np.inf, theta, 0)
     t_start = time.perf_counter()
     for step in range(steps + 1):  # the last pass only scores the final iterate
-        (J, failed), g = grad_fn(theta, params, train_terrain)
-        J, failed = np.asarray(J), np.asarray(failed)
-        finite = np.asarray(jnp.all(jnp.stack([jnp.all(jnp.isfinite(l.reshape(l.shape[0], -1)), axis=1)
-                                               for l in jax.tree_util.tree_leaves(g)]), axis=0))
+        with distributed.collective(f"tuning step {step}"):
+            (J, failed, finite), g = grad_fn(theta, params, train)
+            J, failed, finite = distributed.to_host((J, failed, finite))
         usable = finite & ~failed
         r = risk_value(J, risk, level)
         if r < best[0]:
             best = (r, theta, step)
         w = jnp.asarray(risk_weights(J, usable, risk, level), jnp.float32)
-        g = jax.tree_util.tree_map(
-            lambda l: jnp.tensordot(w, jnp.where(usable.reshape((-1,) + (1,) * (l.ndim - 1)), l, 0.0), 1), g)
+        with distributed.collective(f"tuning step {step}"):
+            g = jax.tree_util.tree_map(jnp.asarray, distributed.to_host(_combine(w, usable, g)))
         gnorm = float(optax.tree.norm(g))
         for k, v in (("step", step), ("risk", r), ("mean", float(J.mean())),
                      ("failures", int(failed.sum())), ("dropped", int((~usable).sum())),
@@ -126,6 +156,6 @@ def tune_gains(scenario: Scenario, params: Params, gains0: Gains, train_terrain,
         updates, opt_state = opt.update(g, opt_state, theta)
         theta = optax.apply_updates(theta, updates)
     gains = transforms.to_gains(best[1], mode)
-    before = evaluate(scenario, gains0, params, val_terrain, cfg=cfg)
-    after = evaluate(scenario, gains, params, val_terrain, cfg=cfg)
+    before = evaluate(scenario, gains0, params, val_terrain, cfg=cfg, across_processes=True)
+    after = evaluate(scenario, gains, params, val_terrain, cfg=cfg, across_processes=True)
     return TuneResult(gains, history, best[2], before, after)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 import traceback
 
@@ -24,6 +25,8 @@ BATCH_COMMANDS = ("bench", "identify", "tune", "sweep", "montecarlo")
 # Jacobian programs): they ask XLA for its faster-compiling loop emitters
 # (`rover_jax.devices.prefer_fast_compile`).
 COMPILE_BOUND_COMMANDS = ("identify", "simulate", "reproduce")
+# Commands that can run as one of several processes (`--distributed`, rover_jax.cli.distributed).
+DISTRIBUTED_COMMANDS = ("tune", "sweep", "montecarlo")
 
 # Subcommand modules, in the order they appear in --help.
 SUBCOMMAND_MODULES = (
@@ -129,6 +132,11 @@ def main(argv=None) -> int:
     if run is None:
         parser.print_help(sys.stderr)
         return 2
+    from . import distributed as launch
+
+    several = args.command in DISTRIBUTED_COMMANDS and launch.wanted(args)
+    if several and not launch.is_child():
+        return launch.supervise(argv, args)
     from ..devices import (
         chunk_size,
         enable_compilation_cache,
@@ -145,11 +153,23 @@ def main(argv=None) -> int:
         print(f"rover-jax: error: {err}", file=sys.stderr)
         return 2
     enable_compilation_cache()
+    from ..distributed import PeerLost, process_count, process_index, start
+
     try:
+        if several:
+            start(launch.settings(args))
+            launch.joined(process_index(), process_count())
         status = run(args)
     except InputError as err:
         print(f"rover-jax: error: {_one_line(err)}", file=sys.stderr)
         return 2
+    except PeerLost as err:
+        # Out at once: JAX's exit handler would wait for the lost process at its shutdown
+        # barrier. Everything written so far is complete (results are renamed into place).
+        print(f"rover-jax: error: {_one_line(err)}{launch.resumable(args)}", file=sys.stderr,
+              flush=True)
+        sys.stdout.flush()
+        os._exit(launch.LOST)
     except KeyboardInterrupt:
         print("rover-jax: interrupted", file=sys.stderr)
         return 130

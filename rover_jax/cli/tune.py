@@ -11,9 +11,10 @@ import time
 
 import numpy as np
 
-from .. import rovers
+from .. import distributed, rovers
 from ..errors import UsageError
 from ..extras import figures_wanted, require
+from . import distributed as launch
 
 
 def _common(p: argparse.ArgumentParser, gains: bool = True) -> None:
@@ -35,6 +36,7 @@ def _common(p: argparse.ArgumentParser, gains: bool = True) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument("--no-cache", action="store_true", help="no persistent compilation cache")
     p.add_argument("--no-plots", action="store_true", help="do not write figures")
+    launch.add_arguments(p)
 
 
 def add_parser(subparsers) -> None:
@@ -111,7 +113,11 @@ def _setup(args):
     if scenario.duration <= 0 or scenario.steps % scenario.record_every:
         raise UsageError(f"--duration must be a positive multiple of {scenario.record_every * scenario.dt} s")
     params = rover.nominal(rover.parameters.parse_assignments(args.set), batch.DTYPE)
-    say = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
+    # In a run of several processes each one's progress lines say whose they are.
+    who = (f"[process {distributed.process_index()}/{distributed.process_count()}] "
+           if distributed.process_count() > 1 else "")
+    say = (lambda s: None) if args.quiet else (
+        lambda s: print(who + s, file=sys.stderr, flush=True))
     return scenario, params, say
 
 
@@ -166,6 +172,8 @@ def run_tune(args) -> int:
                      mode="full" if args.full else "diagonal", risk=args.risk, level=args.level,
                      progress=say)
     wall = time.perf_counter() - t0
+    if not distributed.is_main():
+        return 0  # every process holds the same gains; process 0 reports them
     terms = rovers.get(args.rover).tuning.terms
     table, numbers = report.before_after_table(res.before, res.after, args.level,
                                                names=("initial" if args.init else "paper", "tuned"),
@@ -220,6 +228,8 @@ def run_sweep(args) -> int:
     t0 = time.perf_counter()
     out = sweep(scenario, gains, params, terrain, axes)
     wall = time.perf_counter() - t0
+    if not distributed.is_main():
+        return 0  # every process has the whole grid; process 0 reports it
     J, F = np.atleast_2d(out["mean_objective"]), np.atleast_2d(out["failures"])
     if len(axes) == 1:
         J, F = J.T, F.T
@@ -257,9 +267,11 @@ def run_montecarlo(args) -> int:
     if timing["computed"]:
         say(f"computed {timing['computed']} chunk(s) in {timing['wall_s']:.1f} s, "
             f"{timing['rover_steps_per_s']:.3g} rover-steps/s")
+    if not distributed.is_main():
+        return 0  # process 0 merges the folder and reports
     if not timing["complete"]:
         print(f"stopped after {timing['computed']} new chunk(s); "
-              f"{timing['computed'] + timing['skipped']}/{timing['chunks']} done; rerun to resume")
+              f"{timing['done']}/{timing['chunks']} done; rerun to resume")
         _write_json(args.json, {"timing": timing})
         return 0
     res = MC.analyse(MC.load(args.out), scenario, args.level)
