@@ -157,6 +157,15 @@ class FitResult:
                               (self.verdict.level_ratio if self.verdict else {}).items()}
         out["correlation"] = {"names": list(self.names),
                               "matrix": np.nan_to_num(u.correlation).round(6).tolist()}
+        if u.covariance.shape == (len(self.names),) * 2:
+            linear = np.asarray(u.linear, bool)
+            out["covariance"] = {
+                "names": list(self.names),
+                "space": ["linear" if lin else "log" for lin in linear],
+                "mean": [float(v) if lin else float(np.log(v))
+                         for v, lin in zip(self.values, linear)],
+                "matrix": [[float(c) if np.isfinite(c) else None for c in row]
+                           for row in u.covariance]}
         out["identifiability"] = {"singular_values": u.singular_values.tolist(),
                                   "statements": u.statements}
         out["method"] = self.method

@@ -36,6 +36,11 @@ class Uncertainty:
     identifiable: np.ndarray  # (P,) bool
     scale: float  # s^2 applied to the covariance
     statements: list[str]
+    # Covariance of the estimates where they are fitted: log(p) for a physical parameter, the
+    # value itself [its unit] for a linear one (`linear`); NaN rows and columns where a
+    # parameter is not determined.
+    covariance: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
+    linear: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, bool))
 
 
 def _combination_words(names, v, threshold=0.25):
@@ -141,5 +146,10 @@ def gauss_newton_uncertainty(J: np.ndarray, residual: np.ndarray, n_params: int,
         if rel_k >= IDENTIFIABLE_REL_STD and np.count_nonzero(np.abs(evecs[:, k]) >= 0.25) > 1:
             statements.append(f"poorly determined combination: {_combination_words(names, evecs[:, k])}"
                               f" (relative std {rel_k:.0%} along this direction)")
+    s_lin = np.where(linear, scales, 1.0)
+    fitted_cov = cov * np.outer(s_lin, s_lin)
+    undetermined = ~np.isfinite(var)
+    fitted_cov[undetermined, :] = np.nan
+    fitted_cov[:, undetermined] = np.nan
     return Uncertainty(names, values, std, rel, ci, corr, sv, evecs, identifiable, scale,
-                       statements)
+                       statements, fitted_cov, linear)

@@ -104,7 +104,7 @@ def _spd_solve4(M, Lm, b):
 
 @_spd_solve4.defjvp
 def _spd_solve4_jvp(primals, tangents):
-    (M, Lm, b), (dM, _, db) = primals, tangents
+    (_, Lm, b), (dM, _, db) = primals, tangents
     x = cho_solve4(Lm, b)
     return x, cho_solve4(Lm, db - matvec(dM, x))
 

@@ -11,11 +11,11 @@ import json
 
 import numpy as np
 import pytest
-
-from rover_jax.cli import main
-from rover_jax.logs import PLANAR_OUTPUTS, Log, read_log
+from _fit_checks import covariance_agrees
 
 from identify.fit import fit_logs
+from rover_jax.cli import main
+from rover_jax.logs import PLANAR_OUTPUTS, Log, read_log
 
 # The preset (the first guess) is 30-50% off each of these.
 TRUTH = dict(K_F=20500.0, K_R=21000.0, C_F=2050.0, C_R=4100.0, C_x=22000.0, mu=0.65)
@@ -61,6 +61,8 @@ def test_recovers_parameters_with_honest_intervals(logs):
     # Residuals at the optimum are at the noise level the log states.
     for c, r in res.rms.items():
         assert r < 3.0 * res.sigma[c], (c, r, res.sigma[c])
+    covariance_agrees(res.as_json())
+
 
 
 def _with_noise(log: Log, level: float, seed: int) -> Log:

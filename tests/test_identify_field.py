@@ -8,6 +8,7 @@ import json
 
 import numpy as np
 import pytest
+from _fit_checks import covariance_agrees
 
 from rover_jax.cli import main
 from rover_jax.logs import read_log, write_log
@@ -86,6 +87,7 @@ def test_a_field_log_is_identified_with_the_gyro_bias_and_latency(field_log, tmp
     # The bias and a physical parameter are estimated together: their correlation is there.
     names = out["correlation"]["names"]
     assert "offset:pitch_rate" in names and np.isfinite(out["correlation"]["matrix"]).all()
+    covariance_agrees(out)
 
 
 @pytest.mark.slow

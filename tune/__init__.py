@@ -5,7 +5,7 @@ from .batch import evaluate as evaluate
 from .gains_io import load_gains as load_gains
 from .gains_io import save_gains as save_gains
 from .montecarlo import analyse as analyse
-from .montecarlo import load as load_chunks
+from .montecarlo import load as load_chunks  # noqa: F401 - the public name differs
 from .montecarlo import parse_vary as parse_vary
 from .montecarlo import run_chunks as run_chunks
 from .montecarlo import sample_params as sample_params

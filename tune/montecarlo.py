@@ -67,12 +67,16 @@ def parse_vary(text: str | None, rover: "str | rovers.RoverModel | None" = None)
     return out
 
 
-def sample_params(nominal, vary: dict, seed: int, indices, rover=None):
+def sample_params(nominal, vary: dict, seed: int, indices, rover=None, posterior=None):
     """A batched parameter set (len(indices),) of the samples `indices` of stream `seed`
-    (the rover's parameter pytree: Params, or FourWheelParams for rover "four-wheel")."""
+    (the rover's parameter pytree: Params, or FourWheelParams for rover "four-wheel"): the
+    nominal values, the posterior's parameters drawn from it (tune.posterior), the --vary
+    ones from their ranges."""
     pm = rovers.get(rover).parameters
     base = pm.to_dict(nominal)
     cols = {k: np.full(len(indices), v) for k, v in base.items()}
+    if posterior is not None:
+        cols.update(posterior.draw(seed, indices))
     for j, i in enumerate(indices):
         rng = np.random.default_rng([int(seed), int(i), PARAM_STREAM])
         for name in sorted(vary):  # a fixed order: the same draws whatever the dict order
@@ -85,13 +89,16 @@ def sample_params(nominal, vary: dict, seed: int, indices, rover=None):
     return type(nominal)(**{k: jnp.asarray(cols[k], DTYPE) for k in pm.names})
 
 
-def _settings(scenario, gains, nominal, vary, n, seed, chunk, cfg) -> dict:
-    return {"n": int(n), "seed": int(seed), "chunk": int(chunk),
-            "vary": {k: list(v) for k, v in sorted(vary.items())},
-            "scenario": _scenario_dict(scenario),
-            "gains": {k: v for k, v in gains_to_dict(gains).items() if k != "meta"},
-            "params": scenario.rover.parameters.to_dict(nominal),
-            "objective": list(cfg or default_objective(scenario.rover))}
+def _settings(scenario, gains, nominal, vary, n, seed, chunk, cfg, posterior=None) -> dict:
+    out = {"n": int(n), "seed": int(seed), "chunk": int(chunk),
+           "vary": {k: list(v) for k, v in sorted(vary.items())},
+           "scenario": _scenario_dict(scenario),
+           "gains": {k: v for k, v in gains_to_dict(gains).items() if k != "meta"},
+           "params": scenario.rover.parameters.to_dict(nominal),
+           "objective": list(cfg or default_objective(scenario.rover))}
+    if posterior is not None:  # absent otherwise: earlier folders keep their fingerprint
+        out["posterior"] = posterior.settings()
+    return out
 
 
 def _scenario_dict(scenario) -> dict:
@@ -112,7 +119,8 @@ def _save_npz(path: str, **arrays) -> None:
 
 def run_chunks(scenario: Scenario, gains, nominal, vary: dict, *, n: int, seed: int,
                out_dir: str, chunk: int = 256, cfg: ObjectiveConfig | None = None,
-               max_chunks: int | None = None, progress: Callable[[str], None] | None = None) -> dict:
+               max_chunks: int | None = None, progress: Callable[[str], None] | None = None,
+               posterior=None) -> dict:
     """Compute the missing chunks (at most max_chunks of them in each process). Returns
     timing of this call: {computed, skipped, chunks, done, wall_s, rover_steps_per_s,
     complete} (computed: by this process; skipped: finished before; done: chunks on disk
@@ -120,7 +128,7 @@ def run_chunks(scenario: Scenario, gains, nominal, vary: dict, *, n: int, seed: 
     if n < 1 or chunk < 1:
         raise UsageError("--n and --chunk must be positive")
     os.makedirs(out_dir, exist_ok=True)
-    settings = _settings(scenario, gains, nominal, vary, n, seed, chunk, cfg)
+    settings = _settings(scenario, gains, nominal, vary, n, seed, chunk, cfg, posterior)
     manifest = os.path.join(out_dir, "manifest.json")
     fp = _fingerprint(settings)
     if os.path.exists(manifest):
@@ -128,7 +136,7 @@ def run_chunks(scenario: Scenario, gains, nominal, vary: dict, *, n: int, seed: 
             old = json.load(fh)
         if old.get("fingerprint") != fp:
             raise UsageError(f"{out_dir} holds a Monte Carlo run with other settings "
-                             "(seed, n, chunk, vary, gains or scenario); use another --out")
+                             "(seed, n, chunk, vary, fit, gains or scenario); use another --out")
     elif distributed.is_main():
         with open(manifest + ".tmp", "w") as fh:
             json.dump({"fingerprint": fp, "settings": settings}, fh, indent=1)
@@ -148,7 +156,7 @@ def run_chunks(scenario: Scenario, gains, nominal, vary: dict, *, n: int, seed: 
     for c in mine:
         idx = np.arange(c * chunk, min(n, (c + 1) * chunk))
         lanes = np.arange(c * chunk, (c + 1) * chunk)  # padded: same shape for every chunk
-        params = sample_params(nominal, vary, seed, lanes, scenario.rover)
+        params = sample_params(nominal, vary, seed, lanes, scenario.rover, posterior)
         terrain = terrain_batch(scenario.terrain, seed, lanes)
         tc = time.perf_counter()
         m = evaluate(scenario, gains, params, terrain, cfg=cfg, keep_x=True)

@@ -14,17 +14,28 @@ STATS = ("mean", "p50", "p95", "cvar")
 
 def before_after_table(before: dict, after: dict, level: float = 0.9,
                        names=("paper", "tuned"), terms=TERMS) -> tuple[str, dict]:
-    """A text table (and the same numbers as a dict) of the validation aggregates."""
-    sb, sa = summarize(before, level, terms), summarize(after, level, terms)
-    rows = [f"{'quantity':<12}{'gains':<8}" + "".join(f"{s:>12}" for s in STATS) + f"{'failures':>10}"]
+    """A text table (and the same numbers as a dict) of the validation aggregates of two
+    gain sets."""
+    return comparison_table({names[0]: before, names[1]: after}, level, terms)
+
+
+def comparison_table(results: dict, level: float = 0.9, terms=TERMS) -> tuple[str, dict]:
+    """The validation aggregates of several gain sets ({name: per-rollout metrics}, all on
+    the same rollouts): a text table and the same numbers as a dict."""
+    stats = {name: summarize(m, level, terms) for name, m in results.items()}
+    width = max(8, max(len(n) for n in stats) + 1)
+    rows = [f"{'quantity':<12}{'gains':<{width}}" + "".join(f"{s:>12}" for s in STATS)
+            + f"{'failures':>10}"]
     for key in ("objective",) + tuple(terms):
-        for name, s in zip(names, (sb, sa)):
+        for name, s in stats.items():
             a = s[key]
             fails = str(s["failures"]) if key == "objective" else ""
-            rows.append(f"{key:<12}{name:<8}" + "".join(f"{a[k]:>12.4g}" for k in STATS) + f"{fails:>10}")
-    rows.append(f"lifted wheels (rollouts): {names[0]} {sb['lifted']}, {names[1]} {sa['lifted']};"
-                f" CVaR at level {level}")
-    return "\n".join(rows), {names[0]: sb, names[1]: sa}
+            rows.append(f"{key:<12}{name:<{width}}" + "".join(f"{a[k]:>12.4g}" for k in STATS)
+                        + f"{fails:>10}")
+    rows.append("lifted wheels (rollouts): " + ", ".join(f"{n} {s['lifted']}"
+                                                        for n, s in stats.items())
+                + f"; CVaR at level {level}")
+    return "\n".join(rows), stats
 
 
 def _plt():
@@ -112,8 +123,10 @@ def sweep_line(path: str, x_values, Z, x_label: str) -> None:
     plt.close(fig)
 
 
-def bands_figure(path: str, t, bands: dict, quantiles, units: dict | None = None) -> None:
-    """bands: {'X': (nq, K), ...} of the task error e = x_d - x; units: {'X': 'm', ...}."""
+def bands_figure(path: str, t, bands: dict, quantiles, units: dict | None = None,
+                 title: str | None = None) -> None:
+    """bands: {'X': (nq, K), ...} of the task error e = x_d - x; units: {'X': 'm', ...};
+    title: a line above the panels (what the samples are)."""
     plt = _plt()
     names = list(bands)
     fig, axes = plt.subplots(len(names), 1, figsize=(7, 2.2 * len(names)), sharex=True)
@@ -129,6 +142,8 @@ def bands_figure(path: str, t, bands: dict, quantiles, units: dict | None = None
         ax.grid(True, alpha=0.3)
     np.atleast_1d(axes)[0].legend(fontsize=7)
     np.atleast_1d(axes)[-1].set_xlabel("t [s]")
+    if title:
+        np.atleast_1d(axes)[0].set_title(title, fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

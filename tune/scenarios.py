@@ -31,7 +31,7 @@ GRID = dict(length=30.0, dx=0.05, x_start=-10.0)
 
 # Seed streams: terrains and parameter samples of the same (seed, index) must not share
 # random numbers.
-TERRAIN_STREAM, PARAM_STREAM = 0, 1
+TERRAIN_STREAM, PARAM_STREAM, POSTERIOR_STREAM = 0, 1, 2
 
 
 @dataclasses.dataclass(frozen=True)

@@ -12,6 +12,7 @@ import dataclasses
 import itertools
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -126,14 +127,17 @@ def grid_gains(base: Gains, axes: list[Axis]) -> tuple[Gains, list[tuple]]:
 def run_sweep(scenario, base: Gains, params, terrain, axes: list[Axis],
               cfg: ObjectiveConfig | None = None) -> dict:
     """Mean objective, failures and mean normalised errors per grid point, shaped like the
-    grid (len(axes[0].values), len(axes[1].values)) (or 1-D)."""
+    grid (len(axes[0].values), len(axes[1].values)) (or 1-D). params: one set, or one per
+    terrain (batched like it), used at every grid point."""
     G, points = grid_gains(cast(base), axes)
     n_g, n_t = len(points), int(terrain.heights.shape[0])
+    per_terrain = jnp.ndim(jax.tree_util.tree_leaves(params)[0]) > 0
     gains_b = Gains(*[jnp.repeat(getattr(G, f), n_t, axis=0) for f in ("M_des", "K_d", "K_p", "K_F")])
     terr_b = type(terrain)(**{f: jnp.tile(getattr(terrain, f), (n_g,) + (1,) * (getattr(terrain, f).ndim - 1))
                               for f in ("x0", "dx", "heights", "mu_scale")})
-    m = evaluate(scenario, gains_b, broadcast(cast(params), n_g * n_t), terr_b, cfg=cfg,
-                 across_processes=True)
+    params_b = (jax.tree_util.tree_map(lambda a: jnp.tile(a, n_g), cast(params)) if per_terrain
+                else broadcast(cast(params), n_g * n_t))
+    m = evaluate(scenario, gains_b, params_b, terr_b, cfg=cfg, across_processes=True)
     shape = tuple(len(a.values) for a in axes)
     per = lambda v: np.asarray(v).reshape(n_g, n_t)
     J = per(m["objective"])

@@ -48,9 +48,11 @@ class TuneResult(NamedTuple):
 
 
 @functools.lru_cache(maxsize=None)
-def _grad_fn(scenario: Scenario, cfg: ObjectiveConfig, mode: str, devices: tuple):
+def _grad_fn(scenario: Scenario, cfg: ObjectiveConfig, mode: str, devices: tuple,
+             params_batched: bool = False):
     """grad_fn(theta, params, terrains) -> ((J (n,), failed (n,), finite (n,)), per-rollout
-    gradients), the rollouts split over `devices`.
+    gradients), the rollouts split over `devices`; params one set, or one per terrain
+    (`params_batched`).
 
     Each rollout gets its own copy of theta, and the gradient of the sum of the objectives
     with respect to the copies is every rollout's own gradient (the rollouts share nothing):
@@ -63,7 +65,8 @@ def _grad_fn(scenario: Scenario, cfg: ObjectiveConfig, mode: str, devices: tuple
         return m["objective"], m["failed"]
 
     def total(thetas, params, terrains):
-        J, failed = jax.vmap(loss, in_axes=(0, None, 0))(thetas, params, terrains)
+        J, failed = jax.vmap(loss, in_axes=(0, 0 if params_batched else None, 0))(
+            thetas, params, terrains)
         return jnp.sum(J), (J, failed)
 
     total_and_grad = jax.value_and_grad(total, has_aux=True)
@@ -74,7 +77,7 @@ def _grad_fn(scenario: Scenario, cfg: ObjectiveConfig, mode: str, devices: tuple
                                     for l in jax.tree_util.tree_leaves(g)]), axis=0)
         return (J, failed, finite), g
 
-    split = per_device(per_rollout, (True, False, True), list(devices))
+    split = per_device(per_rollout, (True, params_batched, True), list(devices))
 
     def grad_fn(theta, params, terrains):
         return split(broadcast(theta, batch_size(terrains)), params, terrains)
@@ -114,9 +117,11 @@ def risk_value(J, risk: str = "mean", level: float = 0.9) -> float:
 def tune_gains(scenario: Scenario, params: Params, gains0: Gains, train_terrain, val_terrain, *,
                steps: int = 10, learning_rate: float = 0.1, mode: str = "diagonal",
                risk: str = "mean", level: float = 0.9, cfg: ObjectiveConfig | None = None,
-               progress: Callable[[str], None] | None = None) -> TuneResult:
+               progress: Callable[[str], None] | None = None, val_params=None) -> TuneResult:
     """Tune from gains0 on the training batch for `steps` adam steps; score both gain sets
-    on the validation batch."""
+    on the validation batch. params: one parameter set, or one per training terrain (samples
+    of the rover's uncertainty, tune.posterior); val_params: those of the validation
+    terrains (default: params)."""
     params, gains0 = cast(params), cast(gains0)
     theta = transforms.init(gains0, mode)
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(learning_rate))
@@ -127,14 +132,19 @@ def tune_gains(scenario: Scenario, params: Params, gains0: Gains, train_terrain,
     if distributed.active() and n_train % len(devices):
         raise UsageError(f"--train {n_train}: over several processes the training terrains "
                          f"must be a multiple of the run's {len(devices)} devices")
-    train = distributed.to_global(train_terrain, mesh) if distributed.active() else train_terrain
-    grad_fn = _grad_fn(scenario, cfg, mode, devices)
+    params_batched = jnp.ndim(jax.tree_util.tree_leaves(params)[0]) > 0
+    train = (train_terrain, params) if params_batched else (train_terrain,)
+    if distributed.active():
+        train = distributed.to_global(train, mesh)
+    train_params = train[1] if params_batched else params
+    train = train[0]
+    grad_fn = _grad_fn(scenario, cfg, mode, devices, bool(params_batched))
     history = {k: [] for k in ("step", "risk", "mean", "failures", "dropped", "grad_norm", "wall_s")}
     best = (np.inf, theta, 0)
     t_start = time.perf_counter()
     for step in range(steps + 1):  # the last pass only scores the final iterate
         with distributed.collective(f"tuning step {step}"):
-            (J, failed, finite), g = grad_fn(theta, params, train)
+            (J, failed, finite), g = grad_fn(theta, train_params, train)
             J, failed, finite = distributed.to_host((J, failed, finite))
         usable = finite & ~failed
         r = risk_value(J, risk, level)
@@ -156,6 +166,7 @@ def tune_gains(scenario: Scenario, params: Params, gains0: Gains, train_terrain,
         updates, opt_state = opt.update(g, opt_state, theta)
         theta = optax.apply_updates(theta, updates)
     gains = transforms.to_gains(best[1], mode)
-    before = evaluate(scenario, gains0, params, val_terrain, cfg=cfg, across_processes=True)
-    after = evaluate(scenario, gains, params, val_terrain, cfg=cfg, across_processes=True)
+    val_params = params if val_params is None else cast(val_params)
+    before = evaluate(scenario, gains0, val_params, val_terrain, cfg=cfg, across_processes=True)
+    after = evaluate(scenario, gains, val_params, val_terrain, cfg=cfg, across_processes=True)
     return TuneResult(gains, history, best[2], before, after)

@@ -36,6 +36,12 @@ def _common(p: argparse.ArgumentParser, gains: bool = True) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument("--no-cache", action="store_true", help="no persistent compilation cache")
     p.add_argument("--no-plots", action="store_true", help="do not write figures")
+    p.add_argument("--from-fit", default=None, metavar="FIT.json",
+                   help="draw the parameters an identification fitted from its estimate and "
+                        "covariance (rover-jax identify --json), correlations kept; the rest "
+                        "stay nominal (or come from --vary)")
+    p.add_argument("--inflate", type=float, default=1.0, metavar="F",
+                   help="with --from-fit: widen the fit's standard deviations F times")
     launch.add_arguments(p)
 
 
@@ -121,6 +127,40 @@ def _setup(args):
     return scenario, params, say
 
 
+def _posterior(args, params, varied=()):
+    """The --from-fit posterior (None without it) and the nominal parameters with the fit's
+    estimates in place of the preset's."""
+    if args.from_fit is None:
+        if args.inflate != 1.0:
+            raise UsageError("--inflate goes with --from-fit")
+        return None, params
+    from tune.posterior import load_fit
+
+    posterior = load_fit(args.from_fit, args.rover, args.inflate, tuple(varied))
+    import jax.numpy as jnp
+
+    estimate = {k: jnp.asarray(v, jnp.asarray(getattr(params, k)).dtype)
+                for k, v in posterior.estimate().items()}
+    return posterior, params.replace(**estimate)
+
+
+def _sources(posterior, varied=()) -> dict:
+    """Which parameters came from where, for the JSON and the figures."""
+    return {"from_fit": list(posterior.names) if posterior else [],
+            "fit": posterior.source if posterior else None,
+            "inflate": posterior.inflate if posterior else None, "varied": sorted(varied)}
+
+
+def _sources_line(sources) -> str:
+    parts = []
+    if sources["from_fit"]:
+        parts.append(f"from {sources['fit']}: {', '.join(sources['from_fit'])}"
+                     + (f" (std x{sources['inflate']:g})" if sources["inflate"] != 1 else ""))
+    if sources["varied"]:
+        parts.append(f"varied: {', '.join(sources['varied'])}")
+    return "; ".join(parts)
+
+
 def _write_json(path, data) -> None:
     if path:
         with open(path, "w") as fh:
@@ -149,7 +189,7 @@ def _positive(name, v):
 
 
 def run_tune(args) -> int:
-    from tune import gains_io, report, scenarios, transforms
+    from tune import batch, gains_io, report, scenarios, transforms
     from tune.tuning import tune_gains
 
     scenario, params, say = _setup(args)
@@ -162,32 +202,59 @@ def run_tune(args) -> int:
     _check_parent("--out", args.out, create=True)
     _check_parent("--json", args.json)
     draw = figures_wanted(args.no_plots)
+    posterior, params = _posterior(args, params)
     # training and validation come from different seed streams: held out by construction
     train = scenarios.terrain_batch(scenario.terrain, 2 * args.seed, args.train)
     val = scenarios.terrain_batch(scenario.terrain, 2 * args.seed + 1, args.val)
     say(f"tune ({args.rover}): {args.train} training / {args.val} validation terrains, {scenario.duration} s at "
         f"dt {scenario.dt}, {'full' if args.full else 'diagonal'} gains, risk {args.risk}")
+    kw = dict(steps=args.steps, learning_rate=args.lr, mode="full" if args.full else "diagonal",
+              risk=args.risk, level=args.level, progress=say)
     t0 = time.perf_counter()
-    res = tune_gains(scenario, params, gains0, train, val, steps=args.steps, learning_rate=args.lr,
-                     mode="full" if args.full else "diagonal", risk=args.risk, level=args.level,
-                     progress=say)
+    point = None
+    if posterior is None:
+        res = tune_gains(scenario, params, gains0, train, val, **kw)
+    else:
+        # Training terrain k with posterior sample k of the training stream, validation on
+        # samples and terrains of the held-out streams; the same tuning at the point estimate
+        # alone is the baseline the robust gains must beat.
+        from tune.montecarlo import sample_params
+
+        train_p = sample_params(params, {}, 2 * args.seed, range(args.train), args.rover,
+                                posterior)
+        val_p = sample_params(params, {}, 2 * args.seed + 1, range(args.val), args.rover,
+                              posterior)
+        say("parameters " + _sources_line(_sources(posterior)) + "; tuning for the point "
+            "estimate, then over the posterior")
+        # The point estimate as a batch too: both tunings run one compiled program.
+        point = tune_gains(scenario, batch.broadcast(params, args.train), gains0, train, val,
+                           val_params=val_p, **kw)
+        res = tune_gains(scenario, train_p, gains0, train, val, val_params=val_p, **kw)
     wall = time.perf_counter() - t0
     if not distributed.is_main():
         return 0  # every process holds the same gains; process 0 reports them
     terms = rovers.get(args.rover).tuning.terms
-    table, numbers = report.before_after_table(res.before, res.after, args.level,
-                                               names=("initial" if args.init else "paper", "tuned"),
-                                               terms=terms)
+    first = "initial" if args.init else "paper"
+    results = {first: res.before, "tuned": res.after}
+    if point is not None:
+        results = {first: res.before, "point-estimate": point.after, "tuned": res.after}
+    table, numbers = report.comparison_table(results, args.level, terms)
     print(table)
-    b, a = numbers[list(numbers)[0]]["objective"]["mean"], numbers["tuned"]["objective"]["mean"]
+    b, a = numbers[first]["objective"]["mean"], numbers["tuned"]["objective"]["mean"]
     print(f"validation mean objective {b:.4g} -> {a:.4g} ({100 * (1 - a / b):.1f}% lower), "
           f"best step {res.best_step}, {wall:.1f} s")
+    if point is not None:
+        pp, pr = numbers["point-estimate"]["objective"], numbers["tuned"]["objective"]
+        print(f"held-out posterior: p95 {pp['p95']:.4g} tuned for the point estimate, "
+              f"{pr['p95']:.4g} tuned over the posterior; CVaR {pp['cvar']:.4g} -> "
+              f"{pr['cvar']:.4g}")
     meta = {"rover": args.rover, "scenario": scenario.name, "duration": scenario.duration,
             "steps": args.steps,
             "lr": args.lr, "risk": args.risk, "mode": "full" if args.full else "diagonal",
             "train": args.train, "val": args.val, "seed": args.seed,
             "validation_mean_before": b, "validation_mean_after": a,
-            "positive_definite": transforms.is_positive(res.gains)}
+            "positive_definite": transforms.is_positive(res.gains),
+            "parameters": _sources(posterior)}
     gains_io.save_gains(args.out, res.gains, meta)
     rep = args.report or (os.path.dirname(os.path.abspath(args.out)))
     os.makedirs(rep, exist_ok=True)
@@ -199,7 +266,9 @@ def run_tune(args) -> int:
         written.append(os.path.join(rep, "learning_curve.png"))
         report.learning_curve(written[-1], res.history, b, a)
     _write_json(args.json, {"validation": numbers, "history": res.history, "wall_s": wall,
-                            "gains": gains_io.gains_to_dict(res.gains, meta)})
+                            "gains": gains_io.gains_to_dict(res.gains, meta),
+                            **({} if point is None else {
+                                "point_estimate_gains": gains_io.gains_to_dict(point.gains)})})
     say("wrote " + ", ".join(written + ([args.json] if args.json else [])))
     return 0
 
@@ -216,6 +285,7 @@ def run_sweep(args) -> int:
     _positive("--terrains", args.terrains)
     axes = [parse_axis(args.x, args.linear, args.rover)] + (
         [parse_axis(args.y, args.linear, args.rover)] if args.y else [])
+    posterior, params = _posterior(args, params)
     gains = gains_io.load_gains(args.gains, rover=args.rover)
     _check_parent("--json", args.json)
     plot = None if args.no_plots else args.plot
@@ -223,6 +293,12 @@ def run_sweep(args) -> int:
         _check_parent("--plot", plot)
         require("plot", "--plot")
     terrain = scenarios.terrain_batch(scenario.terrain, args.seed, args.terrains)
+    if posterior is not None:  # terrain k with posterior sample k, at every grid point
+        from tune.montecarlo import sample_params
+
+        params = sample_params(params, {}, args.seed, range(args.terrains), args.rover,
+                               posterior)
+        say("parameters " + _sources_line(_sources(posterior)))
     n = int(np.prod([len(a.values) for a in axes])) * args.terrains
     say(f"sweep: {n} rollouts of {scenario.duration} s in one batch")
     t0 = time.perf_counter()
@@ -243,7 +319,7 @@ def run_sweep(args) -> int:
             report.heat_map(plot, axes[1].values, axes[0].values, J, axes[1].label,
                             axes[0].label, F)
         say(f"wrote {plot}")
-    _write_json(args.json, dict(out, wall_s=wall))
+    _write_json(args.json, dict(out, wall_s=wall, parameters=_sources(posterior)))
     return 0
 
 
@@ -258,12 +334,16 @@ def run_montecarlo(args) -> int:
     _positive("--n", args.n)
     _positive("--chunk", args.chunk)
     vary = MC.parse_vary(args.vary, args.rover)
+    posterior, params = _posterior(args, params, vary)
+    sources = _sources(posterior, vary)
     gains = gains_io.load_gains(args.gains, rover=args.rover)
     _check_parent("--json", args.json)
     draw = figures_wanted(args.no_plots)
+    if posterior is not None:
+        say("parameters " + _sources_line(sources))
     timing = MC.run_chunks(scenario, gains, params, vary, n=args.n, seed=args.seed,
                            out_dir=args.out, chunk=args.chunk, max_chunks=args.max_chunks,
-                           progress=say)
+                           progress=say, posterior=posterior)
     if timing["computed"]:
         say(f"computed {timing['computed']} chunk(s) in {timing['wall_s']:.1f} s, "
             f"{timing['rover_steps_per_s']:.3g} rover-steps/s")
@@ -287,13 +367,15 @@ def run_montecarlo(args) -> int:
     if draw and res["bands"]:
         written.append(os.path.join(args.out, "bands.png"))
         report.bands_figure(written[-1], res["t"], res["bands"], MC.QUANTILES,
-                            units=dict(zip(rover.task, rover.task_units)))
+                            units=dict(zip(rover.task, rover.task_units)),
+                            title=f"{s['n']} samples; parameters " + (
+                                _sources_line(sources) or "nominal"))
     if draw:
         written.append(os.path.join(args.out, "metrics.png"))
         report.histograms(written[-1], MC.load(args.out),
                           ("objective",) + rover.terms[:3] + ("effort",))
     _write_json(args.json, {"summary": s, "timing": timing, "quantiles": list(MC.QUANTILES),
-                            "t": res["t"], "bands": res["bands"]})
+                            "t": res["t"], "bands": res["bands"], "parameters": sources})
     if args.json:
         written.append(args.json)
     if written:

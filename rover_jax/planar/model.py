@@ -23,7 +23,7 @@ from jax.ad_checkpoint import checkpoint_name
 
 from ..linalg import entries, small_sum, solve_spd4, unstack, vecmat
 from ..newton import SOLVED
-from ..terrain import Terrain, friction_scale, height, height_taylor
+from ..terrain import Terrain, friction_scale, height_taylor
 from ..trig import cos_sin
 from ..tyre import longitudinal_force
 from .params import Params
@@ -133,7 +133,7 @@ def strut_lengths_and_points(params: Params, ref: StaticRef, local, qb):
     Returns a (10,) vector: chassis CoM (x, z), arm CoM (x, z), front wheel centre (x, z),
     rear wheel centre (x, z), strut lengths (l_F, l_R).
     """
-    X, Z, theta, psi = qb[0], qb[1], qb[2], qb[3]
+    X, Z, psi = qb[0], qb[1], qb[3]
     A_x, A_z, a = _attach_points(params, ref, qb)
     z_c = ref.z_s + Z
     b = a + psi
