@@ -46,7 +46,7 @@ def _command(args):
 
 
 def _start(args, n=2, devices=1):
-    """n processes of one run, each in its own session (so a test can kill one whole)."""
+    """n processes of one run, each its own process group (so a test can kill one whole)."""
     port = _free_port()
     return [subprocess.Popen(_command(args + ["--coordinator", f"localhost:{port}",
                                               "--num-processes", str(n), "--process-id", str(k)]),
