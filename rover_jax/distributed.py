@@ -122,10 +122,10 @@ def global_mesh(across_processes: bool = True):
     """A one-axis mesh ("batch") over every process's devices (this process's alone when it
     runs alone or `across_processes` is false)."""
     import jax
-    from jax.sharding import Mesh
 
-    devices = jax.devices() if active() and across_processes else jax.local_devices()
-    return Mesh(np.asarray(devices), ("batch",))
+    from .devices import batch_mesh
+
+    return batch_mesh(jax.devices() if active() and across_processes else None)
 
 
 def to_global(tree, mesh=None):

@@ -133,11 +133,11 @@ def tune_gains(scenario: Scenario, params: Params, gains0: Gains, train_terrain,
         raise UsageError(f"--train {n_train}: over several processes the training terrains "
                          f"must be a multiple of the run's {len(devices)} devices")
     params_batched = jnp.ndim(jax.tree_util.tree_leaves(params)[0]) > 0
-    train = (train_terrain, params) if params_batched else (train_terrain,)
-    if distributed.active():
-        train = distributed.to_global(train, mesh)
-    train_params = train[1] if params_batched else params
-    train = train[0]
+    train, train_params = train_terrain, params
+    if distributed.active():  # batched arguments as arrays over the run's devices
+        train = distributed.to_global(train_terrain, mesh)
+        if params_batched:
+            train_params = distributed.to_global(params, mesh)
     grad_fn = _grad_fn(scenario, cfg, mode, devices, bool(params_batched))
     history = {k: [] for k in ("step", "risk", "mean", "failures", "dropped", "grad_norm", "wall_s")}
     best = (np.inf, theta, 0)

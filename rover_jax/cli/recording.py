@@ -109,6 +109,33 @@ def run_with_progress(params, terrain, state0, t, dt, u, *, substeps: int, schem
 # Sample schedules
 
 
+# ---------------------------------------------------------------------------------------------
+# Pieces of the rovers' --excite programs (numpy, at the log times)
+
+
+def random_steps(t: np.ndarray, duration: float, rng, count: int) -> list[np.ndarray]:
+    """`count` step signals, one per wheel: levels alternating +1, -0.6, each held 0.4-1.2 s
+    at random (drawn from rng, wheel after wheel)."""
+    steps = []
+    for _ in range(count):
+        edges = (np.cumsum(rng.uniform(0.4, 1.2, size=int(duration / 0.4) + 3))
+                 - rng.uniform(0.0, 0.4))
+        n = np.searchsorted(edges, t, side="right")
+        steps.append(np.where(n % 2 == 0, 1.0, -0.6))
+    return steps
+
+
+def bursts(t: np.ndarray, duration: float) -> np.ndarray:
+    """Every 4 s from t = 2.5 s a 0.3 s burst (raised edges) of height 1, alternately driving
+    (x 1) and braking (x -0.55)."""
+    burst = np.zeros_like(t)
+    for k, t0 in enumerate(np.arange(2.5, duration, 4.0)):
+        u = np.clip((t - t0) / 0.3, 0.0, 1.0)
+        window = np.where((u > 0) & (u < 1), np.sin(np.pi * u) ** 0.25, 0.0)
+        burst += (1.0 if k % 2 == 0 else -0.55) * window
+    return burst
+
+
 def uniform_schedule(duration: float, rate: float, dt: float):
     """Log times (K + 1,), intervals and the integrator steps per interval of a run of
     `duration` logged at `rate` with steps of `dt`."""

@@ -24,9 +24,11 @@ from ..four_wheel.rover import FOUR_WHEEL, INPUTS, OUTPUTS, initial_state
 from ..logs import read_log, write_log
 from ..terrain import parse_terrain_spec
 from .recording import (
+    bursts,
     log_columns,
     log_metadata,
     plot_run,
+    random_steps,
     replay_schedule,
     run_with_progress,
     uniform_schedule,
@@ -51,16 +53,8 @@ def excitation(t: np.ndarray, duration: float, seed: int) -> np.ndarray:
     D = max(float(duration), 1e-9)
     drive = np.cos(np.pi * np.clip(t / D, 0.0, 1.0))
     rng = np.random.default_rng([int(seed), 3])
-    steps = []
-    for _ in range(4):
-        edges = np.cumsum(rng.uniform(0.4, 1.2, size=int(D / 0.4) + 3)) - rng.uniform(0.0, 0.4)
-        n = np.searchsorted(edges, t, side="right")
-        steps.append(np.where(n % 2 == 0, 1.0, -0.6))
-    burst = np.zeros_like(t)
-    for k, t0 in enumerate(np.arange(2.5, D, 4.0)):
-        u = np.clip((t - t0) / 0.3, 0.0, 1.0)
-        window = np.where((u > 0) & (u < 1), np.sin(np.pi * u) ** 0.25, 0.0)
-        burst += (1.0 if k % 2 == 0 else -0.55) * window
+    steps = random_steps(t, D, rng, 4)  # one per wheel
+    burst = bursts(t, D)
     scale = np.array([1.0, 1.0, 3.0, 3.0])  # rear wheels have three times the radius
     T = np.stack([scale[i] * (4.0 * drive + 8.0 * steps[i] + 64.0 * burst) for i in range(4)],
                  axis=1)

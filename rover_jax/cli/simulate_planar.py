@@ -33,9 +33,11 @@ from ..planar.params import parse_assignments, preset, to_dict
 from ..sensors import load_sensors, motor_columns, sensor_columns
 from ..terrain import parse_terrain_spec
 from .recording import (
+    bursts,
     log_columns,
     log_metadata,
     plot_run,
+    random_steps,
     replay_schedule,
     run_with_progress,
     uniform_schedule,
@@ -97,16 +99,8 @@ def excitation(t: np.ndarray, duration: float, seed: int) -> np.ndarray:
     up = np.sin(2 * np.pi * (f0 * t + 0.5 * (f1 - f0) * t**2 / D))
     down = np.sin(2 * np.pi * (f1 * t + 0.5 * (f0 - f1) * t**2 / D) + 0.7)
     rng = np.random.default_rng([int(seed), 1])
-    steps = []
-    for _ in range(2):  # each wheel: levels alternate +1, -0.6 with random hold times
-        edges = np.cumsum(rng.uniform(0.4, 1.2, size=int(D / 0.4) + 3)) - rng.uniform(0.0, 0.4)
-        n = np.searchsorted(edges, t, side="right")
-        steps.append(np.where(n % 2 == 0, 1.0, -0.6))
-    burst = np.zeros_like(t)
-    for k, t0 in enumerate(np.arange(2.5, D, 4.0)):
-        u = np.clip((t - t0) / 0.3, 0.0, 1.0)
-        window = np.where((u > 0) & (u < 1), np.sin(np.pi * u) ** 0.25, 0.0)
-        burst += (1.0 if k % 2 == 0 else -0.55) * window
+    steps = random_steps(t, D, rng, 2)  # one per wheel
+    burst = bursts(t, D)
     T_F = 4.0 * drive + 15.0 * up + 10.0 * steps[0] + 130.0 * burst
     T_R = 12.0 * drive + 45.0 * down + 30.0 * steps[1] + 360.0 * burst
     fade = 0.5 - 0.5 * np.cos(np.pi * np.clip(t / 0.5, 0.0, 1.0))
