@@ -12,6 +12,14 @@ K_R, C_x, mu 3%, C_F, C_R 8%) with the truth inside its 95% interval, every para
 calls not identifiable has no tight interval, and it never says `converged` at residuals far
 above the noise (that is a failure whatever the estimates).
 
+Each case is judged twice, by two readings of "the truth inside its 95% interval". Strict:
+inside every parameter's own interval. Six exactly calibrated intervals all cover the truth
+together in only 0.95^6 = 74% of cases (less for correlated ones, at most 95%), so a
+strict success rate near 95% would mean intervals too wide. Joint: the truth inside the
+fit's 95% confidence region of the identifiable parameters together (the JSON covariance,
+chi-square with as many degrees of freedom as parameters), which a calibrated fit meets in
+95% of cases. Both rates are printed; the per-parameter coverage is the calibration check.
+
 With `--field` each case's run is recorded by field sensors instead (`simulate --sensors`):
 encoders, a gyro with a bias (+-0.02 rad/s) and a latency (0-40 ms), an accelerometer, the
 struts at 50 or 100 Hz, the arm encoder and x at 5 or 10 Hz, each with its own noise level;
@@ -124,6 +132,38 @@ def make_log(case: dict, folder: str) -> tuple[str, str]:
     return path, terrain
 
 
+def joint_distance(case: dict, fit: dict) -> tuple[float, int]:
+    """Squared Mahalanobis distance of the truth from the estimate in the fit's covariance
+    (its own log / linear space) over the identifiable parameters, and their count; inf
+    where the covariance of any of them is missing."""
+    cov = fit.get("covariance")
+    names = [k for k, p in fit["parameters"].items() if p["identifiable"]]
+    if not names:
+        return 0.0, 0
+    if cov is None:
+        return float("inf"), len(names)
+    idx = [cov["names"].index(k) for k in names]
+    m = np.array([[cov["matrix"][i][j] for j in idx] for i in idx], dtype=float)
+    if not np.all(np.isfinite(m)):
+        return float("inf"), len(names)
+    truth = np.array([case["truth"][k] if cov["space"][i] == "linear"
+                      else np.log(case["truth"][k]) for k, i in zip(names, idx)])
+    d = truth - np.array([cov["mean"][i] for i in idx])
+    return float(d @ np.linalg.solve(m, d)), len(names)
+
+
+def judge_joint(case: dict, fit: dict, kinds: list[str]) -> tuple[bool, list[str]]:
+    """The joint reading (module doc) of a case `judge_case` judged strictly (its `kinds`):
+    the per-parameter interval misses replaced by one test of the joint region."""
+    from scipy.stats import chi2
+
+    joint = [k for k in kinds if not k.endswith("interval misses")]
+    d2, n = joint_distance(case, fit)
+    if n and not d2 <= chi2.ppf(0.95, n):
+        joint.append(f"truth outside the joint 95% region (chi2 {d2:.3g}, {n} dof)")
+    return not joint, joint
+
+
 def judge_case(case: dict, fit: dict) -> tuple[bool, list[str]]:
     kinds = []
     tolerance = FIELD_TOLERANCE if "sensors" in case else TOLERANCE
@@ -194,9 +234,12 @@ def main(argv=None) -> int:
             seconds = time.perf_counter() - t0
         if fit is None:
             ok, kinds = False, [f"exit {rc}"]
+            ok_joint, joint = ok, kinds
         else:
             ok, kinds = judge_case(case, fit)
-        rec = dict(case, ok=ok, failures=kinds, seconds=round(seconds, 1),
+            ok_joint, joint = judge_joint(case, fit, kinds)
+        rec = dict(case, ok=ok, failures=kinds, ok_joint=ok_joint, joint_failures=joint,
+                   covariance=fit and fit.get("covariance"), seconds=round(seconds, 1),
                    converged=fit and fit["converged"], adequate=fit and fit["adequate"],
                    warnings=fit and fit["warnings"],
                    estimates=fit and {k: v["value"] for k, v in fit["parameters"].items()},
@@ -204,7 +247,8 @@ def main(argv=None) -> int:
                    ci95=fit and {k: v["ci95"] for k, v in fit["parameters"].items()})
         with open(args.out, "a") as fh:
             fh.write(json.dumps(rec) + "\n")
-        print(f"seed {seed}: {'ok  ' if ok else 'FAIL'} {case['channels']:<17} scale "
+        print(f"seed {seed}: {'ok  ' if ok else 'FAIL'} {'ok  ' if ok_joint else 'FAIL'} "
+              f"{case['channels']:<17} scale "
               f"{case['scale']:.2f} noise {case['noise']:.3f} meta {case['metadata']!s:<5} "
               f"{seconds:5.1f} s {'; '.join(kinds)}", flush=True)
     summary(args.out)
@@ -221,7 +265,12 @@ def summary(path: str) -> None:
         recs = [json.loads(line) for line in fh if line.strip()]
     n = len(recs)
     n_ok = sum(r["ok"] for r in recs)
-    print(f"success {n_ok}/{n} = {n_ok / max(n, 1):.0%}")
+    print(f"success {n_ok}/{n} = {n_ok / max(n, 1):.0%} (strict: every interval covers)")
+    judged = [r for r in recs if "ok_joint" in r]
+    if judged:
+        n_joint = sum(r["ok_joint"] for r in judged)
+        print(f"success {n_joint}/{len(judged)} = {n_joint / len(judged):.0%} (joint: the truth "
+              "inside the 95% region)")
     kinds: dict = {}
     for r in recs:
         for k in r["failures"]:
@@ -229,10 +278,20 @@ def summary(path: str) -> None:
                     else k.split(" ", 1)[1] if " " in k else k)
             kinds[kind] = kinds.get(kind, 0) + 1
     print("failures by kind:", ", ".join(f"{k} {v}" for k, v in sorted(kinds.items())) or "none")
+    joint_kinds: dict = {}
+    for r in judged:
+        for k in r["joint_failures"]:
+            kind = ("estimate outside tolerance" if " off " in k else "outside the joint region"
+                    if "joint" in k else k.split(" ", 1)[1] if " " in k else k)
+            joint_kinds[kind] = joint_kinds.get(kind, 0) + 1
+    if judged:
+        print("joint failures by kind:", ", ".join(
+            f"{k} {v}" for k, v in sorted(joint_kinds.items())) or "none")
     for cs in (*CHANNEL_SETS, "field"):
         sub = [r for r in recs if r["channels"] == cs]
         if sub:
-            print(f"  {cs:<17} {sum(r['ok'] for r in sub)}/{len(sub)}, adequate "
+            print(f"  {cs:<17} {sum(r['ok'] for r in sub)}/{len(sub)} strict, "
+                  f"{sum(bool(r.get('ok_joint')) for r in sub)} joint, adequate "
                   f"{sum(bool(r['adequate']) for r in sub)}, converged "
                   f"{sum(bool(r['converged']) for r in sub)}")
     fitted = [r for r in recs if r["estimates"]]

@@ -58,7 +58,7 @@ from .solvers import (
     optax_then_lbfgs,
 )
 from .uncertainty import Uncertainty, gauss_newton_uncertainty
-from .verdict import Verdict, judge
+from .verdict import LEVEL_ESTIMATED, LEVEL_STATED, STRUCTURED_LAG1, Verdict, judge
 
 # What `rover-jax identify` runs with no options (its command line takes its defaults from
 # here): besides the rover's default --fit, these keyword arguments of `fit_logs`.
@@ -441,6 +441,37 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
             break
         result = trial
         x_start = result.x
+    # 5. A fresh start where the fit does not explain the data: every training segment's
+    # states from its guesses again, now at the fitted parameters, then the last robust stage
+    # and least squares; the lower cost is kept. A state the data see only through the rest
+    # of the rover can be carried into a wrong basin at the start values and held there by
+    # the parameters, which then fit it: an unlogged arm replayed under its logged torque
+    # drifts from its unstable pose at the servo's angle to the stable mirror pose below
+    # the horizontal, whose chassis loads differ a little (docs/design/identification.md).
+    reference = (dict(zip(channels, map(float, sigma))) if noise_known else sample_noise)
+    if _unexplained(problem, result.x, seg.mask & ~validation[:, None, None], reference,
+                    noise_known):
+        theta = result.x[:P]
+        train = np.nonzero(~validation)[0]
+        say("fresh segment states (fitted parameters held)")
+        fresh = initial_states(problem, theta, seg.state_candidates, train, _STATE_ITERATIONS,
+                               huber_k=_HUBER_K, restart_rms=_RESTART_RMS,
+                               states=result.x[P:].reshape(S, N))
+        states, _, n_eval, _ = chain_from_previous(problem, theta, fresh.states, fresh.rms,
+                                                   train, _RESTART_RMS, _RESTART_ITERATIONS,
+                                                   _HUBER_K)
+        state_evaluations += fresh.iterations + n_eval
+        weight, iters = _CONTINUATION[-1]
+        problem.continuity_weight = weight
+        say("fresh start: robust stage")
+        robust = solve(np.concatenate([theta, states.ravel()]), free_train, train_rows,
+                       min(iters, max_iter), robust=True)
+        say("fresh start: least squares")
+        trial = solve(robust.x, free_train, train_rows, max_iter)
+        iterations += robust.iterations + trial.iterations
+        history += robust.history + trial.history
+        if trial.cost < result.cost:
+            result = trial
     restarted = [(s_, a, b) for s_, (a, b) in sorted(restarted.items())]
     if not noise_known:
         # Second pass: noise levels from the residual RMS of each channel (the right weights
@@ -536,6 +567,25 @@ def _sample_noise(logs, channels) -> dict:
                 spread = max(spread, float(np.nanstd(v)))
         out[c] = max(float(np.sqrt(num / max(den, 1))), 1e-9 * spread, 1e-300)
     return out
+
+
+def _unexplained(problem, x, mask, level: dict, noise_known: bool) -> bool:
+    """Whether the residuals at x (on `mask`) fail the verdict's level or whiteness test in
+    any channel (identify/verdict.py): the fit is not one to stop at yet."""
+    P, S, N = problem.P, problem.S, problem.N
+    pred, _ = problem.predictions(x[:P], x[P:].reshape(S, N))
+    err = pred - problem.seg.y
+    limit = LEVEL_STATED if noise_known else LEVEL_ESTIMATED
+    for k, c in enumerate(problem.seg.channels):
+        m = mask[..., k]
+        if not m.any():
+            continue
+        rms = float(np.sqrt(np.mean(err[..., k][m] ** 2)))
+        if level.get(c, 0) > 0 and rms > limit * level[c]:
+            return True
+        if autocorrelation(err[..., k], m, 1)[1] > STRUCTURED_LAG1:
+            return True
+    return False
 
 
 def _huber(rj, res, k):
