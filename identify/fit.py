@@ -12,7 +12,9 @@ measured columns, default --fit) is the rover model's `identification` (rover_ja
    off the samples first and replaced by the residual RMS per channel for a last pass.
 3. Minimise with Levenberg-Marquardt on the autodiff Jacobian (default) or Adam + L-BFGS:
    robust continuation stages on the continuity weight, restarts of segments left far from
-   their samples, then plain least squares, the parameters within a factor of their start.
+   their samples, then plain least squares, the parameters within a factor of their start;
+   where the residuals are not explained then, every segment's states afresh from their
+   guesses at the fitted parameters, and the fit again from there.
 4. Hold out the last part of each log (`holdout`): after the fit, only the held-out
    segments' states are fitted with the parameters fixed, and their RMS is the
    validation error.

@@ -45,3 +45,21 @@ def test_a_hard_case_is_recovered(hard_cases, seed, tmp_path):
           failures)
     assert ok, failures
     assert fit["adequate"] and fit["converged"], fit["warnings"]
+
+
+@pytest.mark.slow
+def test_an_unlogged_arm_is_brought_back_from_its_mirror_pose(hard_cases, tmp_path):
+    """Wheel speeds and struts only: from the preset, the first states-only fit lets the
+    unlogged arm (unstable at the servo's angle under its replayed torque) fall to the stable
+    mirror pose, where the parameters then fit it (C_x -10%, K 0.4% off at 9 std). The fresh
+    start of step 5 of identify/fit.py, at the fitted parameters, finds the arm again."""
+    case = hard_cases.draw_case(12031)
+    assert case["channels"] == "wheels and struts"
+    path, terrain = hard_cases.make_log(case, str(tmp_path))
+    out = tmp_path / "fit.json"
+    assert main(["identify", path, "--terrain", terrain, "--json", str(out), "--no-plots",
+                 "--quiet"]) == 0
+    fit = json.loads(out.read_text())
+    ok, failures = hard_cases.judge_case(case, fit)
+    assert ok, failures
+    assert fit["adequate"] and fit["converged"], fit["warnings"]
