@@ -59,7 +59,7 @@ from .solvers import (
     levenberg_marquardt,
     optax_then_lbfgs,
 )
-from .uncertainty import Uncertainty, gauss_newton_uncertainty
+from .uncertainty import Uncertainty, gauss_newton_uncertainty, halves_agreement
 from .verdict import LEVEL_ESTIMATED, LEVEL_STATED, STRUCTURED_LAG1, Verdict, judge
 
 # What `rover-jax identify` runs with no options (its command line takes its defaults from
@@ -157,6 +157,9 @@ class FitResult:
         out["residual_tau"] = {k: float(v) for k, v in self.tau.items()}
         out["level_ratio"] = {k: float(v) for k, v in
                               (self.verdict.level_ratio if self.verdict else {}).items()}
+        if self.verdict is not None:
+            out["halves_agreement"] = {"chi2": self.verdict.halves[0],
+                                       "dof": self.verdict.halves[1]}
         out["correlation"] = {"names": list(self.names),
                               "matrix": np.nan_to_num(u.correlation).round(6).tolist()}
         if u.covariance.shape == (len(self.names),) * 2:
@@ -501,12 +504,20 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
         rho = autocorrelation((pred - seg.y)[..., k], m_train[..., k], max_lag)
         lag1[c] = float(rho[1])
         tau[c] = integrated_autocorrelation_time(rho)
-    tau_rows = np.concatenate([np.broadcast_to(np.array([tau[c] for c in channels]),
-                                               seg.mask.shape).ravel(),
-                               np.ones(len(problem.valid_next) * N)])[train_rows]
+    tau_all = np.concatenate([np.broadcast_to(np.array([tau[c] for c in channels]),
+                                              seg.mask.shape).ravel(),
+                              np.ones(len(problem.valid_next) * N)])
     unc = gauss_newton_uncertainty(result.jacobian, result.residual, P, fit,
-                                   problem.values(x[:P]), noise_known, row_inflation=tau_rows,
+                                   problem.values(x[:P]), noise_known,
+                                   row_inflation=tau_all[train_rows],
                                    linear=problem.linear, scales=problem.ref_values)
+    # The first and the second half of each log's training segments, each fitted on its own
+    # from the joint optimum (one Gauss-Newton step), should agree within their intervals.
+    r_all, J_all = problem.residual_and_blocks(x[:P], x[P:].reshape(S, N))
+    halves = _halves(problem, validation, rows_per_seg)
+    halves_chi2 = halves_agreement(J_all, r_all, P, halves, fit, problem.values(x[:P]),
+                                   noise_known, row_inflation=tau_all, linear=problem.linear,
+                                   scales=problem.ref_values)
     train_seg_rms = segment_rms(problem, x[:P], x[P:].reshape(S, N))
 
     validation_rms = {}
@@ -540,7 +551,8 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
                                  else sample_noise),
                     noise_known=noise_known, lag1=lag1, tau=tau,
                     segment_rms=train_seg_rms, segment_times=times, training=~validation,
-                    validation_rms=validation_rms, optimiser_converged=result.converged,
+                    validation_rms=validation_rms, halves=halves_chi2,
+                    optimiser_converged=result.converged,
                     optimiser_message=result.message, at_bound=at_bound)
     return FitResult(names=fit, values=problem.values(x[:P]),
                      start=problem.values(theta0), uncertainty=unc, rms=rms,
@@ -568,6 +580,27 @@ def _sample_noise(logs, channels) -> dict:
                 den += n
                 spread = max(spread, float(np.nanstd(v)))
         out[c] = max(float(np.sqrt(num / max(den, 1))), 1e-9 * spread, 1e-300)
+    return out
+
+
+def _halves(problem, validation, rows_per_seg):
+    """(rows, columns) of the two halves in time of every log's training segments: their
+    data rows and the continuity rows within a half, the parameters' columns and their own
+    segments' states (identify/uncertainty.py `halves_agreement`)."""
+    P, S, N = problem.P, problem.S, problem.N
+    log_index = problem.seg.log_index
+    first = np.zeros(S, bool)
+    for li in np.unique(log_index):
+        train = np.nonzero((log_index == li) & ~validation)[0]
+        first[train[:len(train) // 2]] = True
+    out = []
+    for part in (first, ~first & ~validation):
+        segs = np.nonzero(part)[0]
+        links = np.nonzero(part[problem.valid_next] & part[problem.next_index])[0]
+        rows = np.concatenate([(segs[:, None] * rows_per_seg + np.arange(rows_per_seg)).ravel(),
+                               S * rows_per_seg + (links[:, None] * N + np.arange(N)).ravel()])
+        cols = np.concatenate([np.arange(P), (P + segs[:, None] * N + np.arange(N)).ravel()])
+        out.append((rows, cols))
     return out
 
 

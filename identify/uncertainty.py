@@ -14,7 +14,7 @@ import dataclasses
 
 import numpy as np
 
-from .jacobian import gram, scaled_rows
+from .jacobian import gram, restrict, rmatvec, scaled_rows
 
 # A parameter whose relative standard deviation exceeds this is reported as not identifiable
 # from the data (its interval is still given, and is wide).
@@ -153,3 +153,42 @@ def gauss_newton_uncertainty(J: np.ndarray, residual: np.ndarray, n_params: int,
     fitted_cov[:, undetermined] = np.nan
     return Uncertainty(names, values, std, rel, ci, corr, sv, evecs, identifiable, scale,
                        statements, fitted_cov, linear)
+
+
+def halves_agreement(J, residual: np.ndarray, n_params: int, halves, names, values,
+                     noise_known: bool, row_inflation: np.ndarray | None = None,
+                     linear: np.ndarray | None = None,
+                     scales: np.ndarray | None = None) -> tuple[float, int]:
+    """Do two disjoint parts of the data ask for the same parameters? J: the unrestricted
+    weighted Jacobian in blocks at the joint optimum, residual its rows; halves: two (rows,
+    columns) index pairs, each part's data and continuity rows and the parameters' and its
+    own segments' state columns. Each part's own optimum is one Gauss-Newton step from the
+    joint one, with its covariance as `gauss_newton_uncertainty` gives it (row_inflation:
+    over J's rows). Returns the chi-square of the two estimates' difference against the sum
+    of their covariances over the parameters each part determines, and its degrees of
+    freedom (0: no parameter is determined by both). For a right model and noise as the
+    weights say, it follows a chi-square distribution; a model that explains each part with
+    other values lies far above it."""
+    P = n_params
+    if P == 0 or any(len(rows) == 0 for rows, _ in halves):
+        return 0.0, 0
+    steps, unc = [], []
+    for rows, cols in halves:
+        Jh = restrict(J, rows, cols)
+        r = np.asarray(residual)[rows]
+        A = gram(Jh)
+        steps.append(-(np.linalg.pinv(A, rcond=RCOND, hermitian=True) @ rmatvec(Jh, r))[:P])
+        inflation = None if row_inflation is None else np.asarray(row_inflation)[rows]
+        unc.append(gauss_newton_uncertainty(Jh, r, P, names, values, noise_known,
+                                            row_inflation=inflation, linear=linear,
+                                            scales=scales))
+    both = unc[0].identifiable & unc[1].identifiable
+    if not both.any():
+        return 0.0, 0
+    # The covariance holds a linear parameter in its value, a physical one in its log.
+    s_lin = np.where(unc[0].linear, scales if scales is not None else 1.0, 1.0)
+    d = ((steps[0] - steps[1]) * s_lin)[both]
+    V = (unc[0].covariance + unc[1].covariance)[np.ix_(both, both)]
+    w, U = np.linalg.eigh(0.5 * (V + V.T))
+    keep = w > RCOND * max(w.max(), 1e-300)
+    return float(np.sum((U[:, keep].T @ d) ** 2 / w[keep])), int(keep.sum())

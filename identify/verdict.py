@@ -7,8 +7,9 @@ answered here from the residuals, not from the optimiser:
   when it states none, the level read off the samples alone (rover_jax/signals.py), never
   the residual RMS itself (a misfit would then be called noise);
 - structure: the lag-1 autocorrelation of each channel's residuals (white noise: about 0);
-- agreement: segments whose residuals stand out, and held-out segments that the parameters
-  fitted on the rest do not explain;
+- agreement: segments whose residuals stand out, held-out segments that the parameters
+  fitted on the rest do not explain, and the parameters that the two halves of the training
+  data ask for, each on its own (identify/uncertainty.py `halves_agreement`);
 - the optimiser: stopped at its tolerance, inside the parameter bounds.
 
 Each failed check is one sentence saying what and where. `adequate` is false when the
@@ -40,6 +41,18 @@ BAD_SEGMENT_RMS = 3.0
 BAD_SEGMENT_FRACTION = 0.05
 # Held-out RMS over training RMS above which the parameters do not carry over.
 HOLDOUT_RATIO = 1.5
+# The two halves' estimates disagree when their chi-square exceeds this quantile of its
+# distribution for a right model: one false alarm in a thousand right fits.
+HALVES_LEVEL = 0.999
+_HALVES_Z = 3.090  # the standard normal quantile of HALVES_LEVEL
+
+
+def chi2_quantile(dof: int, z: float = _HALVES_Z) -> float:
+    """The chi-square quantile with `dof` degrees of freedom at the normal quantile z
+    (Wilson and Hilferty's cube-root approximation; at the 0.999 level 3% above the exact
+    value at one degree of freedom, 1% at six)."""
+    a = 2.0 / (9.0 * dof)
+    return dof * (1.0 - a + z * np.sqrt(a)) ** 3
 
 
 @dataclasses.dataclass
@@ -49,14 +62,17 @@ class Verdict:
     warnings: list[str]
     level_ratio: dict  # channel -> residual RMS / noise level
     lag1: dict  # channel -> lag-1 autocorrelation of the residuals
+    halves: tuple = (0.0, 0)  # the two halves' chi-square and its degrees of freedom
 
 
 def judge(*, channels, rms: dict, noise_level: dict, noise_known: bool, lag1: dict,
           tau: dict, segment_rms: np.ndarray, segment_times: np.ndarray,
           training: np.ndarray, validation_rms: dict, optimiser_converged: bool,
-          optimiser_message: str, at_bound: list[str]) -> Verdict:
+          optimiser_message: str, at_bound: list[str],
+          halves: tuple[float, int] | None = None) -> Verdict:
     """segment_rms: (S,) data RMS [noise std] per segment; segment_times (S, 2) [s];
-    training: (S,) bool; at_bound: names of fitted parameters that ended on a bound."""
+    training: (S,) bool; at_bound: names of fitted parameters that ended on a bound;
+    halves: the two halves' chi-square and its degrees of freedom."""
     warnings: list[str] = []
     adequate = True
     far = False
@@ -94,6 +110,12 @@ def judge(*, channels, rms: dict, noise_level: dict, noise_known: bool, lag1: di
             adequate = False
             warnings.append(f"{c}: held-out RMS {v:.3g} is {v / rms[c]:.2f}x the training RMS: "
                             "the fitted parameters do not carry over to the held-out part")
+    if halves is not None and halves[1] > 0 and halves[0] > chi2_quantile(halves[1]):
+        adequate = False
+        warnings.append(f"the two halves of the training data, each fitted on its own, ask for "
+                        f"different parameters (chi-square {halves[0]:.3g} on {halves[1]} "
+                        f"degrees of freedom, above {chi2_quantile(halves[1]):.3g}): the model "
+                        "explains them with other values, and the intervals do not cover that")
     converged = bool(optimiser_converged)
     if not optimiser_converged:
         warnings.append(f"the optimiser did not meet its tolerance ({optimiser_message})")
@@ -106,4 +128,5 @@ def judge(*, channels, rms: dict, noise_level: dict, noise_known: bool, lag1: di
     if not converged:
         adequate = False
     return Verdict(adequate=adequate, converged=converged, warnings=warnings,
-                   level_ratio=ratio, lag1=dict(lag1))
+                   level_ratio=ratio, lag1=dict(lag1),
+                   halves=(0.0, 0) if halves is None else (float(halves[0]), int(halves[1])))
