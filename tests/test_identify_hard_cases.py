@@ -1,9 +1,10 @@
-"""Two of the benchmark's hard cases (benchmarks/identify_hard_cases.py), drawn from seeds the
-benchmark's held-out runs do not use: a spin-out without tyre forces and a log without a
-position, each fitted from the preset by `rover-jax identify` and judged by the benchmark's
-own rule (every identifiable estimate within tolerance with the truth in its 95% interval,
-no tight interval on a parameter called not identifiable, no `converged` far above the
-noise)."""
+"""Three of the benchmark's hard cases (benchmarks/identify_hard_cases.py), each fitted from
+the preset by `rover-jax identify` and judged by the benchmark's own strict rule (every
+identifiable estimate within tolerance with the truth in its 95% interval, no tight interval
+on a parameter called not identifiable, no `converged` far above the noise): a spin-out
+without tyre forces and a log without a position, from seeds the benchmark's held-out runs
+do not use, and the wheels-and-struts log of an earlier run (12031) that showed the
+unlogged arm's mirror pose."""
 
 from __future__ import annotations
 
@@ -30,10 +31,8 @@ def hard_cases():
     return identify_hard_cases
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("seed", [7102, 7119])
-def test_a_hard_case_is_recovered(hard_cases, seed, tmp_path):
-    case = hard_cases.draw_case(seed)
+def _assert_recovered(hard_cases, case, tmp_path):
+    """Fits the case's log from the preset and judges it by the benchmark's rule."""
     path, terrain = hard_cases.make_log(case, str(tmp_path))
     out = tmp_path / "fit.json"
     assert main(["identify", path, "--terrain", terrain, "--json", str(out), "--no-plots",
@@ -48,6 +47,12 @@ def test_a_hard_case_is_recovered(hard_cases, seed, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("seed", [7102, 7119])
+def test_a_hard_case_is_recovered(hard_cases, seed, tmp_path):
+    _assert_recovered(hard_cases, hard_cases.draw_case(seed), tmp_path)
+
+
+@pytest.mark.slow
 def test_an_unlogged_arm_is_brought_back_from_its_mirror_pose(hard_cases, tmp_path):
     """Wheel speeds and struts only: from the preset, the first states-only fit lets the
     unlogged arm (unstable at the servo's angle under its replayed torque) fall to the stable
@@ -55,11 +60,4 @@ def test_an_unlogged_arm_is_brought_back_from_its_mirror_pose(hard_cases, tmp_pa
     start of step 5 of identify/fit.py, at the fitted parameters, finds the arm again."""
     case = hard_cases.draw_case(12031)
     assert case["channels"] == "wheels and struts"
-    path, terrain = hard_cases.make_log(case, str(tmp_path))
-    out = tmp_path / "fit.json"
-    assert main(["identify", path, "--terrain", terrain, "--json", str(out), "--no-plots",
-                 "--quiet"]) == 0
-    fit = json.loads(out.read_text())
-    ok, failures = hard_cases.judge_case(case, fit)
-    assert ok, failures
-    assert fit["adequate"] and fit["converged"], fit["warnings"]
+    _assert_recovered(hard_cases, case, tmp_path)
