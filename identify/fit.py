@@ -60,7 +60,7 @@ from .solvers import (
     optax_then_lbfgs,
 )
 from .uncertainty import Uncertainty, gauss_newton_uncertainty, halves_agreement
-from .verdict import LEVEL_ESTIMATED, LEVEL_STATED, STRUCTURED_LAG1, Verdict, judge
+from .verdict import Verdict, judge, residual_tests
 
 # What `rover-jax identify` runs with no options (its command line takes its defaults from
 # here): besides the rover's default --fit, these keyword arguments of `fit_logs`.
@@ -610,17 +610,12 @@ def _unexplained(problem, x, mask, level: dict, noise_known: bool) -> bool:
     P, S, N = problem.P, problem.S, problem.N
     pred, _ = problem.predictions(x[:P], x[P:].reshape(S, N))
     err = pred - problem.seg.y
-    limit = LEVEL_STATED if noise_known else LEVEL_ESTIMATED
-    for k, c in enumerate(problem.seg.channels):
-        m = mask[..., k]
-        if not m.any():
-            continue
-        rms = float(np.sqrt(np.mean(err[..., k][m] ** 2)))
-        if level.get(c, 0) > 0 and rms > limit * level[c]:
-            return True
-        if autocorrelation(err[..., k], m, 1)[1] > STRUCTURED_LAG1:
-            return True
-    return False
+    channels = problem.seg.channels
+    rms = _rms(pred, problem.seg.y, mask, channels)
+    lag1 = {c: autocorrelation(err[..., k], mask[..., k], 1)[1]
+            for k, c in enumerate(channels) if mask[..., k].any()}
+    _, above, structured = residual_tests(channels, rms, level, noise_known, lag1)
+    return bool(above or structured)
 
 
 def _huber(rj, res, k):

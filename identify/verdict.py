@@ -55,6 +55,19 @@ def chi2_quantile(dof: int, z: float = _HALVES_Z) -> float:
     return dof * (1.0 - a + z * np.sqrt(a)) ** 3
 
 
+def residual_tests(channels, rms: dict, noise_level: dict, noise_known: bool,
+                   lag1: dict) -> tuple[dict, list[str], list[str]]:
+    """The level and whiteness tests of the residuals: each channel's RMS over its noise
+    level, the channels above the level limit, and those whose lag-1 autocorrelation says
+    structured in time."""
+    limit = LEVEL_STATED if noise_known else LEVEL_ESTIMATED
+    ratio = {c: float(rms[c] / noise_level[c]) for c in channels
+             if c in rms and noise_level.get(c, 0) > 0}
+    above = [c for c in ratio if ratio[c] > limit]
+    structured = [c for c in channels if c in lag1 and lag1[c] > STRUCTURED_LAG1]
+    return ratio, above, structured
+
+
 @dataclasses.dataclass
 class Verdict:
     adequate: bool
@@ -76,26 +89,20 @@ def judge(*, channels, rms: dict, noise_level: dict, noise_known: bool, lag1: di
     warnings: list[str] = []
     adequate = True
     far = False
-    limit = LEVEL_STATED if noise_known else LEVEL_ESTIMATED
     source = "the stated noise level" if noise_known else "the noise level of the samples"
-    ratio = {}
-    for c in channels:
-        if c not in rms or not noise_level.get(c, 0) > 0:
-            continue
-        ratio[c] = float(rms[c] / noise_level[c])
-        if ratio[c] > limit:
-            adequate = False
-            far |= ratio[c] > FAR_ABOVE_NOISE
-            hint = "" if noise_known else (" (or its noise is correlated over many samples; "
-                                           "state noise_std in the log's metadata to tell)")
-            warnings.append(f"{c}: residual RMS {rms[c]:.3g} is {ratio[c]:.2f}x {source} "
-                            f"{noise_level[c]:.3g}: the model does not explain it{hint}")
-    for c in channels:
-        if c in lag1 and lag1[c] > STRUCTURED_LAG1:
-            warnings.append(f"{c}: residuals are correlated in time (lag-1 autocorrelation "
-                            f"{lag1[c]:.2f}): unmodelled dynamics or coloured noise; its "
-                            f"intervals are widened for it (x{np.sqrt(tau.get(c, 1.0)):.2g} "
-                            "in std)")
+    ratio, above, structured = residual_tests(channels, rms, noise_level, noise_known, lag1)
+    for c in above:
+        adequate = False
+        far |= ratio[c] > FAR_ABOVE_NOISE
+        hint = "" if noise_known else (" (or its noise is correlated over many samples; "
+                                       "state noise_std in the log's metadata to tell)")
+        warnings.append(f"{c}: residual RMS {rms[c]:.3g} is {ratio[c]:.2f}x {source} "
+                        f"{noise_level[c]:.3g}: the model does not explain it{hint}")
+    for c in structured:
+        warnings.append(f"{c}: residuals are correlated in time (lag-1 autocorrelation "
+                        f"{lag1[c]:.2f}): unmodelled dynamics or coloured noise; its "
+                        f"intervals are widened for it (x{np.sqrt(tau.get(c, 1.0)):.2g} "
+                        "in std)")
     bad = np.nonzero(training & (segment_rms > BAD_SEGMENT_RMS))[0]
     if bad.size:
         worst = bad[np.argsort(-segment_rms[bad])][:3]
