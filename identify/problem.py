@@ -42,7 +42,7 @@ def _keep_state(params, ref, terrain, law, command, state):
     return state
 
 
-def _segment_outputs(theta, states, ref_values, base, terrains, inputs, u_sample, current, k_t,
+def segment_outputs(theta, states, ref_values, base, terrains, inputs, u_sample, current, k_t,
                      names, channels, substeps, scheme, rover):
     """Model outputs (S, L + 1, C) of every segment and its end state (S, N). current (S, M):
     1 where an input column is a motor current, which k_t (fitted, else the fixed `k_t`)
@@ -86,7 +86,7 @@ _STATIC = ("names", "channels", "substeps", "scheme", "rover")
 # the tangent program.
 _FD_SLOT_CALLS = 4
 # Compiled through `_programs` below, which keeps them for every Problem of the same shapes.
-_outputs_jit = jax.jit(_segment_outputs, static_argnames=_STATIC)
+_outputs_jit = jax.jit(segment_outputs, static_argnames=_STATIC)
 
 
 @functools.partial(jax.jit, static_argnames=_STATIC)
@@ -96,7 +96,7 @@ def _tangents_jit(theta, states, ref_values, base, terrains, inputs, u_sample, c
     d_theta = jnp.concatenate([jnp.eye(P), jnp.zeros((N, P))])
     d_states = jnp.concatenate([jnp.zeros((P, S, N)),
                                 jnp.broadcast_to(jnp.eye(N)[:, None, :], (N, S, N))])
-    f = lambda th, st: _segment_outputs(th, st, ref_values, base, terrains, inputs, u_sample,
+    f = lambda th, st: segment_outputs(th, st, ref_values, base, terrains, inputs, u_sample,
                                         current, k_t, names, channels, substeps, scheme, rover)
     primal, tangents = jax.vmap(lambda a, b: jax.jvp(f, (theta, states), (a, b)))(d_theta, d_states)
     return jax.tree_util.tree_map(lambda a: a[0], primal), tangents

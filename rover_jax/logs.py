@@ -70,7 +70,7 @@ FOUR_WHEEL_OUTPUTS = (
 )
 
 ANGLE_COLUMNS = frozenset(
-    ("pitch", "arm", "yaw", "roll", "pitch_rate", "arm_rate", "yaw_rate", "roll_rate",
+    ("pitch", "arm", "arm_ref", "yaw", "roll", "pitch_rate", "arm_rate", "yaw_rate", "roll_rate",
      "omega_f", "omega_r") + _per_wheel("omega") + _per_wheel("steer")
 )
 

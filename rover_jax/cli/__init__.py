@@ -24,7 +24,7 @@ BATCH_COMMANDS = ("bench", "identify", "tune", "sweep", "montecarlo")
 # Commands whose time is mostly compilation (a few rollouts, or identify's residual and
 # Jacobian programs): they ask XLA for its faster-compiling loop emitters
 # (`rover_jax.devices.prefer_fast_compile`).
-COMPILE_BOUND_COMMANDS = ("identify", "simulate", "reproduce")
+COMPILE_BOUND_COMMANDS = ("identify", "simulate", "reproduce", "design")
 # Commands that can run as one of several processes (`--distributed`, rover_jax.cli.distributed).
 DISTRIBUTED_COMMANDS = ("tune", "sweep", "montecarlo")
 
@@ -33,6 +33,7 @@ SUBCOMMAND_MODULES = (
     "rover_jax.cli.simulate",
     "rover_jax.cli.convert",
     "rover_jax.cli.identify",
+    "rover_jax.cli.design",
     "rover_jax.cli.tune",
     "rover_jax.cli.reproduce",
     "rover_jax.cli.bench",

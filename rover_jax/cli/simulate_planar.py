@@ -30,6 +30,7 @@ from ..logs import (
 )
 from ..planar import initial_state
 from ..planar.params import parse_assignments, preset, to_dict
+from ..planar.servo import SERVO_D, SERVO_K, SERVO_MAX_INTERVAL, arm_servo
 from ..sensors import load_sensors, motor_columns, sensor_columns
 from ..terrain import parse_terrain_spec
 from .recording import (
@@ -43,15 +44,6 @@ from .recording import (
     uniform_schedule,
     write_json,
 )
-
-# Arm PD servo about the reference angle (docs/model.md has no arm controller for open-loop runs):
-# tau_arm = tau_hold + K (psi_ref - psi) - D psi'. With the arm's inertia about its joint,
-# about 6.7 kg m^2 for the preset, that is a 17 rad/s, well-damped loop.
-SERVO_K = 2000.0  # [N m / rad]
-SERVO_D = 300.0  # [N m s / rad]
-# The servo is sampled once per log interval; its damping term D h / J must stay well below
-# 2 for the sampled loop to be stable, which bounds the log interval when it is used.
-SERVO_MAX_INTERVAL = 0.02  # [s]
 
 OWN_OPTIONS = ("sensors",)
 
@@ -74,17 +66,6 @@ wheel torque = drive + chirp + steps, on each wheel:
          <= 87 rear, tractions well inside the Dugoff linear range.
 arm: the servo tracks psi0 + 0.25 sin(2 pi 0.3 t) + 0.12 sin(2 pi 1.1 t) rad, faded in over
   the first 0.5 s."""
-
-
-# ---------------------------------------------------------------------------------------------
-# The jitted chunk
-
-
-def _arm_servo(params, ref, terrain, state, t, u, pstate):
-    """u = (T_F, T_R, psi_ref - psi0) -> command (T_F, T_R, tau_arm) by the arm PD servo."""
-    psi_ref = params.psi0 + u[2]
-    tau = ref.tau_hold + SERVO_K * (psi_ref - state.q[3]) - SERVO_D * state.qd[3]
-    return jnp.stack([u[0], u[1], tau]), pstate
 
 
 # ---------------------------------------------------------------------------------------------
@@ -156,7 +137,15 @@ def run(args) -> int:
         duration = float(t[-1] - t[0])
         rate = None
         servo = "torque_arm" not in log.columns
-        arm = np.zeros(n) if servo else log.columns["torque_arm"][:n]
+        # Without an arm torque the servo holds the arm at `arm_ref` (a designed drive's
+        # reference angle, rover-jax design), else at psi0.
+        if servo and "arm_ref" in log.columns:
+            arm = log.columns["arm_ref"][:n] - float(params.psi0)
+            if not np.all(np.isfinite(arm)):
+                raise UsageError(f"{args.inputs}: column arm_ref has missing samples; an "
+                                 "input schedule must be complete")
+        else:
+            arm = np.zeros(n) if servo else log.columns["torque_arm"][:n]
         u = np.stack([log.columns["torque_f"][:n], log.columns["torque_r"][:n], arm], axis=1)
         program = f"replay of {args.inputs}"
     else:
@@ -179,7 +168,7 @@ def run(args) -> int:
     state0 = initial_state(params, args.v0)
     rows, wall = run_with_progress(params, terrain, state0, t, dts, u, substeps=substeps,
                                    scheme=args.scheme, duration=duration, quiet=args.quiet,
-                                   policy=_arm_servo if servo else None)
+                                   policy=arm_servo if servo else None)
 
     truth = to_dict(params)
     if sensor_set is None:
