@@ -6,7 +6,7 @@ several noise seeds, fits every log from the preset (`rover-jax identify`, noise
 stated) and compares, per parameter and drive, the predicted standard error with the ones
 the fits report and with the RMS of their errors.
 
-    python benchmarks/design_check.py --seeds 10 --out design_check.json
+    python benchmarks/design_check.py --seeds 10 --criterion A --out design_check.json
 
 Prints one line per (drive, parameter): predicted, mean reported and realised (RMS error)
 relative standard errors, and the ratio realised / predicted.
@@ -56,6 +56,7 @@ def main(argv=None) -> int:
     ap.add_argument("--torque-max", type=float, default=80.0)
     ap.add_argument("--set", default="K_F=37000,K_R=21000,C_F=3700,C_R=2000,C_x=21000,mu=0.68",
                     help="the true rover of the check (the design is for it too)")
+    ap.add_argument("--criterion", default="A", choices=("D", "A", "E"))
     ap.add_argument("--plan", default=None, help="a plan already designed (its JSON beside)")
     ap.add_argument("--out", default="design_check.json")
     args = ap.parse_args(argv)
@@ -67,8 +68,8 @@ def main(argv=None) -> int:
     if args.plan is None:
         plan, info = os.path.join(work, "plan.csv"), os.path.join(work, "design.json")
         assert cli(["design", "--duration", str(args.duration), "--torque-max",
-                    str(args.torque_max), "--set", args.set, "--out", plan, "--json",
-                    info]) == 0
+                    str(args.torque_max), "--criterion", args.criterion, "--set", args.set,
+                    "--out", plan, "--json", info]) == 0
     else:
         plan, info = args.plan, os.path.splitext(args.plan)[0] + ".json"
     design_s = time.perf_counter() - t0

@@ -144,3 +144,17 @@ def test_a_fit_of_another_rover_or_not_a_fit_is_refused(tmp_path, capsys, conten
     assert main(["design", "--from-fit", str(path), "--out", str(tmp_path / "p.csv")]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_a_designed_drive_determines_the_worst_parameter_twice_as_well(tmp_path):
+    """A 10 s A-optimal drive against the --excite program of the same length and torque
+    limit, same channels and noise levels: the parameter --excite determines worst has a
+    predicted standard error at least 2x smaller, within the limits (about 10 min)."""
+    out = tmp_path / "d.json"
+    assert main(["design", "--criterion", "A", "--set",
+                 "K_F=37000,K_R=21000,C_F=3700,C_R=2000,C_x=21000,mu=0.68",
+                 "--out", str(tmp_path / "plan.csv"), "--json", str(out), "--quiet"]) == 0
+    d = json.loads(out.read_text())
+    assert d["improvement_worst"] >= 2.0
+    assert d["max_speed"]["designed"] <= 1.15 * 2.0
