@@ -219,5 +219,5 @@ def test_compile_bound_commands_ask_for_the_older_loop_emitters():
 def test_only_compile_bound_commands_choose_the_older_emitters():
     from rover_jax import cli
 
-    assert set(cli.COMPILE_BOUND_COMMANDS) == {"identify", "simulate", "reproduce"}
+    assert set(cli.COMPILE_BOUND_COMMANDS) == {"identify", "simulate", "reproduce", "design"}
     assert not {"bench", "tune", "sweep", "montecarlo"} & set(cli.COMPILE_BOUND_COMMANDS)

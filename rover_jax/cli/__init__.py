@@ -21,8 +21,9 @@ from ..errors import InputError, UsageError  # noqa: F401
 # Commands whose work is a batch of rollouts (identify: its segments): they get one CPU
 # device per core (`rover_jax.devices`), asked for before JAX starts.
 BATCH_COMMANDS = ("bench", "identify", "tune", "sweep", "montecarlo")
-# Commands whose time is mostly compilation (a few rollouts, or identify's residual and
-# Jacobian programs): they ask XLA for its faster-compiling loop emitters
+# Commands whose time is mostly compilation (a few rollouts, identify's residual and
+# Jacobian programs, design's gradient program: about half of a 10 s design's time): they
+# ask XLA for its faster-compiling loop emitters
 # (`rover_jax.devices.prefer_fast_compile`).
 COMPILE_BOUND_COMMANDS = ("identify", "simulate", "reproduce", "design")
 # Commands that can run as one of several processes (`--distributed`, rover_jax.cli.distributed).
