@@ -12,8 +12,9 @@ trace of its inverse; E: the log of its smallest eigenvalue) over the amplitudes
 multisine on each input (both wheel torques and the arm servo's reference), by gradient
 through the simulator: the drive is rolled out, its states start the segments, and
 the segments' sensitivities are forward tangents of the same rollouts the fit runs, so the
-gradient flows through both. The drive starts rolling (0.5 m/s by default, as a rover driven
-onto the course), where that gradient is exact. The torques stay within the limit by
+gradient flows through both: reverse mode over forward tangents, for which the rollouts
+re-run their solver loops (`rover_jax.rollout`, reuse_solved). The drive starts at rest by
+default. The torques stay within the limit by
 construction (torque_max tanh(u / torque_max)), the arm within its angle range likewise;
 speed and slip limits are penalties on the simulated run. docs/design/identification.md
 has the reasons.
@@ -33,6 +34,7 @@ from rover_jax.planar.servo import arm_servo
 from rover_jax.rollout import Inputs, rollout
 from rover_jax.tyre import slip_ratio
 
+from .fit import split_segments
 from .problem import segment_outputs
 
 CRITERIA = ("D", "A", "E")
@@ -64,9 +66,8 @@ class Drive:
     torque_max: float  # [N m], both wheels
     speed_max: float  # [m/s]
     slip_max: float  # |slip| of either wheel
-    # Start speed [m/s], rolling without slip (the rover driven onto the course). From rest
-    # the rollout's derivative disagrees with finite differences (docs/design/identification.md).
-    v0: float = 0.5
+    # Start speed [m/s], rolling without slip (0: from rest, as a test drive starts).
+    v0: float = 0.0
 
     @property
     def samples(self) -> int:
@@ -127,8 +128,10 @@ def simulate(params, terrain, u, drive: Drive):
     h = 1.0 / drive.rate
     inputs = Inputs(t=jnp.arange(K) * h, dt=jnp.full(K, h), u=u)
     start = initial_state(params, drive.v0)
+    # The criterion's gradient is reverse mode over the segments' tangents of this run.
     _, _, (commands, states) = rollout(params, terrain, start, inputs, policy=arm_servo,
-                                       substeps=drive.substeps, record=_record)
+                                       substeps=drive.substeps, record=_record,
+                                       reuse_solved=False)
     x0 = PLANAR.identification.vector_from_state(start)
     return commands, jnp.concatenate([x0[None], states])
 
@@ -145,15 +148,15 @@ class Layout:
 
 
 def layout(drive: Drive, segment_seconds: float, holdout: float, chain_seconds: float) -> Layout:
-    """identify/fit.py's cut of a log of this drive."""
+    """identify/fit.py's cut of a log of this drive (`identify.fit.split_segments`)."""
     L = max(2, int(round(segment_seconds * drive.rate)))
     n_seg = max(1, int(np.ceil((drive.samples - 1) / L)))
-    n_val = int(round(holdout * n_seg))
-    S = n_seg - n_val if 0 < n_val < n_seg else n_seg
+    validation, next_segment = split_segments(
+        np.zeros(n_seg, int), np.append(np.arange(1, n_seg), -1), holdout,
+        chain_seconds / segment_seconds)
     # A full segment each: a padded last one adds nothing the others do not.
-    S = min(S, (drive.samples - 1) // L)
-    per_chain = max(1, int(round(chain_seconds / segment_seconds)))
-    return Layout(L, S, tuple((k + 1) % per_chain != 0 for k in range(S - 1)))
+    S = min(int(np.sum(~validation)), (drive.samples - 1) // L)
+    return Layout(L, S, tuple(bool(next_segment[k] >= 0) for k in range(S - 1)))
 
 
 def information(params, terrain, commands, states, names, channels, sigma, lay: Layout,
@@ -178,7 +181,7 @@ def information(params, terrain, commands, states, names, channels, sigma, lay: 
     def outputs(theta, x0):
         return segment_outputs(theta, x0, ref_values, params, terrains, inputs, u_sample, None,
                                jnp.asarray(1.0), tuple(names), tuple(channels),
-                               drive.substeps, "imex", PLANAR)
+                               drive.substeps, "imex", PLANAR, reuse_solved=False)
 
     # P + N tangents give every column (identify/problem.py: the states' block is diagonal).
     d_theta = jnp.concatenate([jnp.eye(P), jnp.zeros((N, P))])

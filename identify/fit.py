@@ -208,6 +208,32 @@ def _noise_from_meta(logs, channels):
     return sig
 
 
+def split_segments(log_index, next_segment, holdout: float, segments_per_chain: float):
+    """The fit's cut of its segments: (validation, next_segment). validation (S,) marks the
+    last `holdout` fraction of each log's segments (held out for validation); next_segment
+    (S,) is the given links (the next segment's index, -1 for none) cut after every
+    `segments_per_chain` segments of a log and between training and validation."""
+    log_index = np.asarray(log_index)
+    next_segment = np.array(next_segment)
+    validation = np.zeros(log_index.size, bool)
+    per_chain = max(1, int(round(segments_per_chain)))
+    for li in np.unique(log_index):
+        idx = np.nonzero(log_index == li)[0]
+        n_val = int(round(holdout * len(idx))) if holdout > 0 else 0
+        if 0 < n_val < len(idx):
+            validation[idx[-n_val:]] = True
+        # Continuity links are cut every chain: each chain is its own multiple-shooting
+        # problem (the parameters are shared). Long chains of stiff continuity penalties make
+        # the normal equations badly conditioned and Levenberg-Marquardt crawl; a cut costs
+        # only the information of one link.
+        for k, j in enumerate(idx):
+            if (k + 1) % per_chain == 0:
+                next_segment[j] = -1
+    # A continuity link counts only within the training or within the validation part.
+    linked = (next_segment >= 0) & (validation == validation[np.maximum(next_segment, 0)])
+    return validation, np.where(linked, next_segment, -1)
+
+
 def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = "paper",
              overrides: dict | None = None, init: dict | None = None, terrain: str = "flat",
              dt: float = 1e-3, segment_seconds: float = 0.5, method: str = "lm",
@@ -279,29 +305,9 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     substeps = max(1, int(round(log_dt / dt)))
     channels = seg.channels
 
-    # Train / validation split: the last `holdout` fraction of each log's segments.
     S = len(seg.log_index)
-    validation = np.zeros(S, bool)
-    if holdout > 0:
-        for li in range(len(logs)):
-            idx = np.nonzero(seg.log_index == li)[0]
-            n_val = int(round(holdout * len(idx)))
-            if 0 < n_val < len(idx):
-                validation[idx[-n_val:]] = True
-    # Continuity links are cut every `chain_seconds`: each chain is its own multiple-shooting
-    # problem (the parameters are shared). Long chains of stiff continuity penalties make
-    # the normal equations badly conditioned and Levenberg-Marquardt crawl; a cut costs
-    # only the information of one link.
-    per_chain = max(1, int(round(chain_seconds / segment_seconds)))
-    for li in range(len(logs)):
-        idx = np.nonzero(seg.log_index == li)[0]
-        for k, j in enumerate(idx):
-            if (k + 1) % per_chain == 0:
-                seg.next_segment[j] = -1
-    # A continuity link counts only within the training or within the validation part.
-    seg.next_segment = np.where(
-        (seg.next_segment >= 0) & (validation == validation[np.maximum(seg.next_segment, 0)]),
-        seg.next_segment, -1)
+    validation, seg.next_segment = split_segments(seg.log_index, seg.next_segment, holdout,
+                                                  chain_seconds / segment_seconds)
 
     sigma_meta = _noise_from_meta(logs, channels) if noise is None else noise
     noise_known = sigma_meta is not None

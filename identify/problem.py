@@ -43,10 +43,11 @@ def _keep_state(params, ref, terrain, law, command, state):
 
 
 def segment_outputs(theta, states, ref_values, base, terrains, inputs, u_sample, current, k_t,
-                     names, channels, substeps, scheme, rover):
+                     names, channels, substeps, scheme, rover, reuse_solved=True):
     """Model outputs (S, L + 1, C) of every segment and its end state (S, N). current (S, M):
     1 where an input column is a motor current, which k_t (fitted, else the fixed `k_t`)
-    turns into the torque; None where every input is a torque."""
+    turns into the torque; None where every input is a torque. reuse_solved: the rollouts'
+    (False where reverse mode differentiates these outputs' tangents: `rover_jax.rollout`)."""
     params = _params(base, names, ref_values, theta)
     if current is not None:
         kt = sensors.motor_constant(names, ref_values, theta, k_t)
@@ -65,7 +66,8 @@ def segment_outputs(theta, states, ref_values, base, terrains, inputs, u_sample,
         # the four-wheel tyre forces depend on the steering angle at that instant.
         start = ident.state_from_vector(x0)
         end, _, ends = rollout(params, terrain, start, inp, law=law, substeps=substeps,
-                               scheme=scheme, record=_keep_state, ref=ref, rover=model)
+                               scheme=scheme, record=_keep_state, ref=ref, rover=model,
+                               reuse_solved=reuse_solved)
         states = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]),
                                         start, ends)
         rec = jax.vmap(lambda s, u: model.measurements(params, ref, terrain, law, u, s))(

@@ -1,4 +1,9 @@
-"""Files the commands write (logs, sidecars, JSON results) get the permissions of any file
+"""Files the commands read and write.
+
+JSON inputs (a fit, gains, a sensor set) are read by `read_json`, whose errors are one line
+naming the option and the file.
+
+Files the commands write (logs, sidecars, JSON results) get the permissions of any file
 the user creates: 0o666 less the process umask.
 
 They are written to a temporary file and renamed into place, so that an interrupted write
@@ -9,9 +14,26 @@ unreadable to the group that could read its figures.
 
 from __future__ import annotations
 
+import json
 import os
 
-__all__ = ["ordinary_mode", "make_ordinary"]
+from .errors import UsageError
+
+__all__ = ["ordinary_mode", "make_ordinary", "read_json"]
+
+
+def read_json(path: str, what: str):
+    """The JSON value in `path`; UsageError "WHAT: <why>" (one line) where the file cannot be
+    read or is not JSON. what names the input, e.g. "--from-fit fit.json"."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            return json.load(fh)
+    except OSError as err:
+        raise UsageError(f"{what}: {err.strerror}") from None
+    except json.JSONDecodeError as err:
+        raise UsageError(f"{what}: not JSON ({err.msg}, line {err.lineno})") from None
+    except UnicodeDecodeError:
+        raise UsageError(f"{what}: not JSON (not UTF-8 text)") from None
 
 
 def _umask() -> int:

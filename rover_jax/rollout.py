@@ -60,13 +60,19 @@ def uniform_inputs(u, dt: float, t0: float = 0.0) -> Inputs:
 def rollout(params, terrain: Terrain, state0, inputs: Inputs, *,
             law=None, policy: Callable | None = None, policy_state=None, substeps: int = 1,
             scheme: str = "imex", record: Callable | str | None = "measurements",
-            record_every: int = 1, checkpoint: bool = True, classic: bool = False,
-            ref=None, rover: RoverModel | None = None):
+            record_every: int = 1, checkpoint: bool = True, reuse_solved: bool = True,
+            classic: bool = False, ref=None, rover: RoverModel | None = None):
     """Integrate K control intervals. Returns (final_state, final_policy_state, records).
 
     rover: the model (`rover_jax.rovers.RoverModel`; by default the registered one whose
     parameters `params` are); record "measurements" (the default) records its measured
     channels, None nothing.
+
+    checkpoint: reverse mode re-computes each interval from its starting state; reuse_solved
+    (with it): that re-computation reuses the iterates the loops converged to instead of
+    re-running the loops. A reverse-mode derivative of forward-mode tangents (of a Jacobian:
+    experiment design) needs reuse_solved=False: with the iterates reused it came out wrong,
+    by 20-70% from rest (docs/design/performance.md).
 
     policy(params, ref, terrain, state, t, u, policy_state) -> (command, policy_state) is
     called once per interval; without one the command is the interval's input row u[k].
@@ -113,7 +119,7 @@ def rollout(params, terrain: Terrain, state0, inputs: Inputs, *,
         return (state, start, pstate), command
 
     if checkpoint:
-        interval = jax.checkpoint(interval, policy=_SAVE_SOLVED)
+        interval = jax.checkpoint(interval, policy=_SAVE_SOLVED if reuse_solved else None)
 
     def group(carry, xs):
         if record_every == 1:  # no scan of length one (see `interval`)

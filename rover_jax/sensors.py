@@ -11,12 +11,12 @@ a position from visual odometry at 10 Hz; no z, pitch, speeds or tyre forces.
 
 from __future__ import annotations
 
-import json
 import math
 
 import numpy as np
 
 from .errors import UsageError
+from .files import read_json
 
 FIELD = {
     "omega_f": {"noise": 0.05},
@@ -38,13 +38,7 @@ def load_sensors(spec: str, channels) -> dict:
     if spec == "field":
         raw = FIELD
     else:
-        try:
-            with open(spec, encoding="utf-8") as fh:
-                raw = json.load(fh)
-        except OSError as e:
-            raise UsageError(f"--sensors {spec}: cannot read ({e.strerror})") from None
-        except ValueError as e:
-            raise UsageError(f"--sensors {spec}: not valid JSON ({e})") from None
+        raw = read_json(spec, f"--sensors {spec}")
     if not isinstance(raw, dict) or not raw:
         raise UsageError(f"--sensors {spec}: expected a JSON object of channels")
     out = {}

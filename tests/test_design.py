@@ -19,9 +19,9 @@ from rover_jax.terrain import parse_terrain_spec
 jax.config.update("jax_enable_x64", True)
 
 NAMES = ("K_F", "K_R", "C_F", "C_R", "C_x", "mu")
-# A short drive: three 0.5 s segments, the last held out, the first two linked.
+# A short drive from rest: three 0.5 s segments, the last held out, the first two linked.
 DRIVE = D.Drive(duration=1.5, rate=100.0, dt=2e-3, torque_max=80.0, speed_max=2.0,
-                slip_max=1.0, v0=0.5)
+                slip_max=1.0, v0=0.0)
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +43,9 @@ def test_the_layout_is_the_fits():
 
 
 def test_the_criterions_gradient_matches_finite_differences(problem):
-    # Driven hard enough that the front tyre leaves its linear range: mu is determined.
+    # Driven hard enough that the front tyre leaves its linear range (mu is determined) and,
+    # braking, that the rover rolls back: from rest, reverse mode over the tangents needs the
+    # rollouts' loops re-run (rover_jax/rollout.py, reuse_solved).
     x = D.initial_design() + 0.05 * np.sin(np.arange(D.design_size()))
     x[:2] = 1.5
     value, grad, (crit, over) = problem.value_and_grad(x)
@@ -102,7 +104,7 @@ def test_the_plan_replays_under_simulate(tmp_path):
     summary = json.loads((tmp_path / "d.json").read_text())
     assert set(summary["predicted_std"]) == set(NAMES)
     assert all(v["designed"] > 0 and v["excite"] > 0 for v in summary["predicted_std"].values())
-    assert main(["simulate", "--inputs", str(plan), "--dt", "2e-3", "--v0", "0.5", "--out",
+    assert main(["simulate", "--inputs", str(plan), "--dt", "2e-3", "--out",
                  str(out), "--quiet"]) == 0
     from rover_jax.logs import read_log
     p, r = read_log(str(plan), schedule=True), read_log(str(out))

@@ -20,6 +20,7 @@ import numpy as np
 
 from rover_jax.closed_loop import Gains
 from rover_jax.errors import UsageError
+from rover_jax.files import read_json
 
 FORMAT = "rover_jax.gains/1"
 
@@ -72,11 +73,7 @@ def load_gains(path: str | None, dtype=None, rover=None) -> Gains:
         return rover.paper_gains(dtype)
     if not os.path.isfile(path):
         raise UsageError(f"gains file {path!r}: no such file")
-    try:
-        with open(path) as fh:
-            d = json.load(fh)
-    except json.JSONDecodeError as err:
-        raise UsageError(f"gains file {path!r}: not JSON ({err.msg}, line {err.lineno})") from None
+    d = read_json(path, f"gains file {path!r}")
     if not isinstance(d, dict):
         raise UsageError(f"gains file {path!r}: expected a JSON object")
     return gains_from_dict(d, dtype, where=f"gains file {path!r}", wheels=len(rover.wheels))

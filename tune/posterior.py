@@ -14,12 +14,12 @@ determine has no distribution to draw from and must come from `--vary` instead.
 from __future__ import annotations
 
 import dataclasses
-import json
 
 import numpy as np
 
 from rover_jax import rovers
 from rover_jax.errors import UsageError
+from rover_jax.files import read_json
 
 from .scenarios import POSTERIOR_STREAM
 
@@ -77,13 +77,7 @@ def load_fit(path: str, rover=None, inflate: float = 1.0,
     model = rovers.get(rover)
     if not (np.isfinite(inflate) and inflate > 0):
         raise UsageError(f"--inflate must be a positive number, got {inflate}")
-    try:
-        with open(path) as fh:
-            fit = json.load(fh)
-    except OSError as err:
-        raise UsageError(f"--from-fit {path}: {err.strerror}") from None
-    except json.JSONDecodeError as err:
-        raise UsageError(f"--from-fit {path}: not JSON ({err.msg}, line {err.lineno})") from None
+    fit = read_json(path, f"--from-fit {path}")
     cov = fit.get("covariance") if isinstance(fit, dict) else None
     if not isinstance(cov, dict) or not {"names", "space", "mean", "matrix"} <= set(cov):
         raise UsageError(f"--from-fit {path}: not a fit written by `rover-jax identify --json` "

@@ -4,19 +4,19 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 
 import numpy as np
 
 from ..errors import UsageError
+from ..files import read_json
 
 LIMIT_HELP = "(a penalty on the simulated drive)"
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    from identify.design import CRITERIA
+    from identify.design import CRITERIA, Drive
 
     p = subparsers.add_parser(
         "design", help="design a test drive that identifies given parameters",
@@ -38,7 +38,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=10.0, metavar="S", help="drive length [s]")
     p.add_argument("--rate", type=float, default=100.0, metavar="HZ", help="log rate")
     p.add_argument("--dt", type=float, default=1e-3, help="integration step [s]")
-    p.add_argument("--v0", type=float, default=0.5, metavar="V",
+    p.add_argument("--v0", type=float, default=Drive.v0, metavar="V",
                    help="start speed [m/s], rolling without slip (simulate the plan with the "
                         "same --v0)")
     p.add_argument("--torque-max", type=float, default=80.0, metavar="NM",
@@ -76,13 +76,7 @@ def _names(text, default):
 
 
 def _read_fit(path):
-    try:
-        with open(path) as fh:
-            fit = json.load(fh)
-    except OSError as err:
-        raise UsageError(f"--from-fit {path}: {err.strerror}") from None
-    except json.JSONDecodeError as err:
-        raise UsageError(f"--from-fit {path}: not JSON ({err.msg}, line {err.lineno})") from None
+    fit = read_json(path, f"--from-fit {path}")
     if not isinstance(fit, dict) or not isinstance(fit.get("parameters"), dict) \
             or not isinstance(fit.get("noise_std"), dict):
         raise UsageError(f"--from-fit {path}: not a fit written by `rover-jax identify --json`")
