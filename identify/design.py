@@ -13,8 +13,8 @@ multisine on each input (both wheel torques and the arm servo's reference), by g
 through the simulator: the drive is rolled out, its states start the segments, and
 the segments' sensitivities are forward tangents of the same rollouts the fit runs, so the
 gradient flows through both: reverse mode over forward tangents, for which the rollouts
-re-run their solver loops (`rover_jax.rollout`, reuse_solved). The drive starts at rest by
-default. The torques stay within the limit by
+re-run their solver loops (`rover_jax.rollout`, reuse_solved). The drive starts rolling by
+default (0.5 m/s, the rover driven onto the course). The torques stay within the limit by
 construction (torque_max tanh(u / torque_max)), the arm within its angle range likewise;
 speed and slip limits are penalties on the simulated run. docs/design/identification.md
 has the reasons.
@@ -66,8 +66,10 @@ class Drive:
     torque_max: float  # [N m], both wheels
     speed_max: float  # [m/s]
     slip_max: float  # |slip| of either wheel
-    # Start speed [m/s], rolling without slip (0: from rest, as a test drive starts).
-    v0: float = 0.0
+    # Start speed [m/s], rolling without slip. From a roll the A-optimal 10 s drive determines
+    # C_x to 0.54% (2.15x --excite's), from rest only to 0.97% (1.78x): the first second
+    # goes into starting (docs/design/identification.md).
+    v0: float = 0.5
 
     @property
     def samples(self) -> int:

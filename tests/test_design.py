@@ -99,7 +99,7 @@ def test_the_information_is_that_of_identifys_jacobian(problem, tmp_path):
 
 def test_the_plan_replays_under_simulate(tmp_path):
     plan, out = tmp_path / "plan.csv", tmp_path / "run.csv"
-    assert main(["design", "--duration", "1.5", "--dt", "2e-3", "--iterations", "0",
+    assert main(["design", "--duration", "1.5", "--dt", "2e-3", "--iterations", "0", "--v0", "0",
                  "--out", str(plan), "--json", str(tmp_path / "d.json"), "--quiet"]) == 0
     summary = json.loads((tmp_path / "d.json").read_text())
     assert set(summary["predicted_std"]) == set(NAMES)
