@@ -58,6 +58,8 @@ def main(argv=None) -> int:
                     help="the true rover of the check (the design is for it too)")
     ap.add_argument("--criterion", default="A", choices=("D", "A", "E"))
     ap.add_argument("--plan", default=None, help="a plan already designed (its JSON beside)")
+    ap.add_argument("--drives", default="designed,excite",
+                    help="which drives to record and fit (comma-separated)")
     ap.add_argument("--out", default="design_check.json")
     args = ap.parse_args(argv)
 
@@ -79,7 +81,9 @@ def main(argv=None) -> int:
     noise, channels, names = design["noise_std"], design["channels"], design["fit"]
     truth = dict(kv.split("=") for kv in args.set.split(","))
     rows = []
-    for drive, schedule in (("designed", plan), ("excite", excite)):
+    drives = [(d, s) for d, s in (("designed", plan), ("excite", excite))
+              if d in args.drives.split(",")]
+    for drive, schedule in drives:
         clean = os.path.join(work, f"{drive}_clean.csv")
         assert cli(["simulate", "--inputs", schedule, "--set", args.set, "--out", clean,
                     "--v0", str(design.get("v0", 0.0)), "--quiet"]) == 0
