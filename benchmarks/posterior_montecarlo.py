@@ -47,7 +47,8 @@ def main(argv=None) -> int:
     result = json.load(open(summary))
     out = {"n": args.n, "chunk": args.chunk, "scenario": args.scenario,
            "identify_s": identify_s, "montecarlo_s": montecarlo_s,
-           "rollouts_per_s": args.n / montecarlo_s, "summary": result["summary"], "timing": result["timing"]}
+           "rollouts_per_s": args.n / montecarlo_s, "summary": result["summary"],
+           "timing": result["timing"]}
     with open(args.out, "w") as fh:
         json.dump(out, fh, indent=1)
     if identify_s is not None:

@@ -219,7 +219,7 @@ def split_segments(log_index, next_segment, holdout: float, segments_per_chain: 
     per_chain = max(1, int(round(segments_per_chain)))
     for li in np.unique(log_index):
         idx = np.nonzero(log_index == li)[0]
-        n_val = int(round(holdout * len(idx))) if holdout > 0 else 0
+        n_val = int(round(holdout * len(idx)))
         if 0 < n_val < len(idx):
             validation[idx[-n_val:]] = True
         # Continuity links are cut every chain: each chain is its own multiple-shooting
