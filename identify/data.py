@@ -49,6 +49,9 @@ class Segments:
     # (S, M) True where the segment's input column is a motor current (torque = k_t times
     # it), not a torque; None: every input is what the model takes.
     current: np.ndarray | None = None
+    # (S, N) True at the state components that are positions the segment's log does not
+    # measure (the rover's `unmeasured_positions`); None: none.
+    unmeasured: np.ndarray | None = None
 
 
 def _by_current(log: Log, rover: RoverModel) -> list[bool]:
@@ -87,7 +90,8 @@ def build_segments(logs: list[Log], terrains: list, segment_seconds: float, para
     L = max(2, int(round(segment_seconds / float(np.median(dts)))))
     typical_dt = float(np.median(dts))
     rows = dict(t=[], dt=[], u=[], us=[], y=[], mask=[], ti=[], li=[], nxt=[], guess=[],
-                current=[])
+                current=[], unmeasured=[])
+    N = rover.identification.state_size
     n_samples = 0
     for li, lg in enumerate(logs):
         t = lg.t
@@ -95,7 +99,12 @@ def build_segments(logs: list[Log], terrains: list, segment_seconds: float, para
         K = n - 1
         n_seg = max(1, math.ceil(K / L))
         starts = np.arange(n_seg) * L
-        guess = np.asarray(rover.identification.guess_states(lg, starts, params, terrains[li]))
+        guess = np.array(rover.identification.guess_states(lg, starts, params, terrains[li]))
+        # Without a position channel the log starts at 0 of its terrain's frame: the only
+        # place the data can be tied to where no bump is in reach of the struts.
+        unmeasured = np.zeros(N, bool)
+        unmeasured[list(rover.identification.unmeasured_positions(lg))] = True
+        guess[:, 0, unmeasured] = 0.0
         # A torque the log does not have may be given by its motor current (k_t applied in
         # the model, identify/problem.py).
         by_current = _by_current(lg, rover)
@@ -137,6 +146,7 @@ def build_segments(logs: list[Log], terrains: list, segment_seconds: float, para
             rows["nxt"].append(base + j + 1 if j + 1 < n_seg else -1)
             rows["guess"].append(guess[:, j])
             rows["current"].append(by_current)
+            rows["unmeasured"].append(unmeasured)
     # Logs may bring different numbers of candidates: pad with each segment's first.
     K = max(g.shape[0] for g in rows["guess"])
     candidates = np.stack([np.concatenate([g, np.repeat(g[:1], K - g.shape[0], 0)])
@@ -149,7 +159,8 @@ def build_segments(logs: list[Log], terrains: list, segment_seconds: float, para
         state_guess=candidates[0], state_candidates=candidates, channels=channels,
         terrains=terrains,
         n_samples=n_samples, rover=rover,
-        current=np.array(rows["current"], bool) if np.any(rows["current"]) else None)
+        current=np.array(rows["current"], bool) if np.any(rows["current"]) else None,
+        unmeasured=np.array(rows["unmeasured"]) if np.any(rows["unmeasured"]) else None)
 
 
 def terrain_for_log(log: Log, default_spec: str = "flat"):

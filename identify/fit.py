@@ -306,8 +306,20 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     channels = seg.channels
 
     S = len(seg.log_index)
+    _, uncut = split_segments(seg.log_index, seg.next_segment, holdout, S + 1)
     validation, seg.next_segment = split_segments(seg.log_index, seg.next_segment, holdout,
                                                   chain_seconds / segment_seconds)
+    # Positions a log does not measure are tied across the chain cuts, and held at the log's
+    # start: otherwise a chain is free to slide along flat ground, where the struts cannot
+    # tell one place from another, and a segment slid off its bumps cannot find them again.
+    link_components = np.ones((S, rover.identification.state_size), bool)
+    held = np.zeros_like(link_components)
+    if seg.unmeasured is not None:
+        across = (uncut >= 0) & (seg.next_segment < 0) & seg.unmeasured.any(axis=1)
+        seg.next_segment = np.where(across, uncut, seg.next_segment)
+        link_components[across] = seg.unmeasured[across]
+        first = np.r_[True, seg.log_index[1:] != seg.log_index[:-1]]
+        held[first] = seg.unmeasured[first]
 
     sigma_meta = _noise_from_meta(logs, channels) if noise is None else noise
     noise_known = sigma_meta is not None
@@ -321,16 +333,18 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
 
     k_t = init_sensors.get(sensors.K_T) if sensors.K_T in fit else k_t_fixed
     problem = Problem(seg, base, fit, sigma, substeps, scheme, k_t=k_t)
+    problem.link_components, problem.held = link_components, held
     P = problem.P
     N = problem.N
     rows_per_seg = seg.mask[0].size
     n_data = S * rows_per_seg
     seg_of_row = np.repeat(np.arange(S), rows_per_seg)
     cont_seg = np.repeat(problem.valid_next, N)
+    counted = link_components[problem.valid_next].ravel()
     train_rows = np.concatenate([np.nonzero(~validation[seg_of_row])[0],
-                                 n_data + np.nonzero(~validation[cont_seg])[0]])
+                                 n_data + np.nonzero(~validation[cont_seg] & counted)[0]])
     state_cols = P + np.arange(N * S).reshape(S, N)
-    free_train = np.concatenate([np.arange(P), state_cols[~validation].ravel()])
+    free_train = np.concatenate([np.arange(P), state_cols[~validation[:, None] & ~held]])
     # The search stays within a factor of the start values (log space): beyond it lies no
     # physical rover, only the far side of a saturated tyre's flat cost.
     lower = np.full(P + N * S, -np.inf)
@@ -460,8 +474,11 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     # drifts from its unstable pose at the servo's angle to the stable mirror pose below
     # the horizontal, whose chassis loads differ a little (docs/design/identification.md).
     reference = (dict(zip(channels, map(float, sigma))) if noise_known else sample_noise)
-    if _unexplained(problem, result.x, seg.mask & ~validation[:, None, None], reference,
-                    noise_known):
+    # A state the logs see only through the rest of the rover can sit in a wrong basin at
+    # residuals equal to the noise (the parameters absorb it): such logs always take it.
+    unseen = any(rover.identification.unseen_states(lg) for lg in logs)
+    if unseen or _unexplained(problem, result.x, seg.mask & ~validation[:, None, None],
+                              reference, noise_known):
         theta = result.x[:P]
         train = np.nonzero(~validation)[0]
         say("fresh segment states (fitted parameters held)")

@@ -161,6 +161,11 @@ class Problem:
         self.P = len(self.names)
         self.valid_next = np.nonzero(segments.next_segment >= 0)[0]
         self.next_index = segments.next_segment[self.valid_next]
+        # (S, N): which components of a segment's link to the next one count (a link across
+        # a chain cut ties the unmeasured positions alone), and which start-state components
+        # are held at their start values (the log's start in an unmeasured position).
+        self.link_components = np.ones((S, self.N), bool)
+        self.held = np.zeros((S, self.N), bool)
         terrains = terrain_mod.stack_terrains(segments.terrains)
         self._terrains = jax.tree_util.tree_map(lambda a: a[segments.terrain_index], terrains)
         self._inputs = Inputs(t=jnp.asarray(segments.t), dt=jnp.asarray(segments.dt),
@@ -240,7 +245,8 @@ class Problem:
         """Continuity rows of links `links`: (next segment's start - this one's end) / scale,
         NumPy or JAX arrays alike."""
         j, nxt = self.valid_next[links], self.next_index[links]
-        return ((states[nxt] - end[j]) / self.continuity_scale * self.continuity_weight).ravel()
+        return ((states[nxt] - end[j]) / self.continuity_scale * self.continuity_weight
+                * self.link_components[j]).ravel()
 
     def residual_and_blocks(self, theta, states):
         """Residual vector r and the Jacobian dr/d(theta, states) (states flattened S x N) in
@@ -253,13 +259,13 @@ class Problem:
         Jd = (dpred * self._weights()[None]).reshape(P + N, S, -1)  # (P + N, S, rows)
         # Continuity rows: (states[next] - end[j]) / scale.
         scale = self.continuity_scale / self.continuity_weight
-        de = -dend[:, self.valid_next, :].transpose(1, 2, 0) / scale[None, :, None]  # (K, N, P + N)
-        K = len(self.valid_next)
+        counted = self.link_components[self.valid_next]  # (K, N)
+        de = (-dend[:, self.valid_next, :].transpose(1, 2, 0) / scale[None, :, None]
+              * counted[..., None])  # (K, N, P + N)
         J = SegmentJacobian(np.ascontiguousarray(Jd[:P].transpose(1, 2, 0)),
                             np.ascontiguousarray(Jd[P:].transpose(1, 2, 0)),
                             np.ascontiguousarray(de[..., :P]), np.ascontiguousarray(de[..., P:]),
-                            np.broadcast_to(1.0 / scale, (K, N)).copy(),
-                            self.valid_next, self.next_index)
+                            counted / scale, self.valid_next, self.next_index)
         return r, J
 
     def segment_residuals(self, theta, states) -> np.ndarray:

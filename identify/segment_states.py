@@ -108,13 +108,16 @@ def solve_slots(problem, theta, starts, slots, max_iter: int = 15,
         c = 0.5 * np.sum(p * p, axis=1)
         return np.where(np.isfinite(c), c, np.inf)
 
+    # A held component (problem.held) keeps its start value: its column is taken out.
+    free = ~problem.held[slots]
     r, J = evaluate(states)
     cost = 0.5 * np.sum(r * r, axis=1)
     evaluations = 1
     for _ in range(max_iter):
         if not active.any():
             break
-        A = np.einsum("srn,srm->snm", J, J)
+        J = J * free[:, None, :]
+        A = np.einsum("srn,srm->snm", J, J) + np.eye(N)[None] * ~free[:, :, None]
         g = np.einsum("srn,sr->sn", J, r)
         diag = np.einsum("snn->sn", A)
         diag = np.maximum(diag, 1e-12 * np.maximum(diag.max(axis=1, keepdims=True), 1e-300))
@@ -208,7 +211,7 @@ def chain_from_previous(problem, theta, states, rms, segments, threshold: float,
         if end is None:
             end = problem.predictions(theta, states)[1]
         trial = states.copy()
-        trial[v] = end[prev]
+        trial[v] = np.where(problem.held[v], states[v], end[prev])
         out = fit_segment_states(problem, theta, trial, [v], max_iter, huber_k)
         evaluations += out.iterations
         if out.rms[v] < rms[v]:

@@ -43,6 +43,12 @@ class Identification:
     terrain)` -> (K, len(starts), state_size) candidate first guesses from the measured
     columns and the terrain. `default_fit`: the parameters fitted when none are named;
     `required_inputs(meta)`: the input columns a log with that metadata must have.
+    `unmeasured_positions(log)`: the indices of the segment state's positions on the
+    terrain that `log` does not measure; a fit takes the log to start at 0 in them (the
+    terrain's frame) and ties them across the whole log (docs/design/identification.md).
+    `unseen_states(log)`: the indices of the state components that `log` sees only through
+    the rest of the rover (neither they nor their rates are measured, nor pinned by other
+    channels); a fit of such a log starts its segments afresh at the fitted parameters.
     """
 
     state_size: int
@@ -54,6 +60,8 @@ class Identification:
     default_fit: tuple[str, ...]
     required_inputs: Callable
     rollout: "RoverModel | None" = None
+    unmeasured_positions: Callable = lambda log: ()
+    unseen_states: Callable = lambda log: ()
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -62,8 +62,9 @@ os.environ["JUPYTER_PATH"] = os.pathsep.join(
 # the workers in collection order, so the run ends on short files instead of one worker
 # finishing a two-minute notebook while the other waits. A file missing from the list
 # keeps its place after them.
-_LONGEST_FIRST = ("test_notebook_02.py", "test_distributed.py", "test_identify_robust.py",
-                  "test_identify.py", "test_gradients.py", "test_integrators.py", "test_tune.py",
+_LONGEST_FIRST = ("test_notebook_05.py", "test_notebook_02.py", "test_distributed.py",
+                  "test_identify_robust.py", "test_design.py", "test_identify.py",
+                  "test_gradients.py", "test_integrators.py", "test_tune.py",
                   "test_four_wheel.py", "test_batching.py", "test_controller.py",
                   "test_identify_baseline.py", "test_tune_four_wheel.py", "test_controller4.py",
                   "test_physics.py")

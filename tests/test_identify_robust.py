@@ -164,3 +164,29 @@ def test_a_segment_far_from_its_samples_starts_again_where_the_model_carries_the
     assert out_rms[v] < 1.05 * at_fit[v]
     np.testing.assert_allclose(out_rms[v], segment_rms(pb, theta, out)[v], rtol=1e-9)
     np.testing.assert_array_equal(out[2], states[2])
+
+
+def test_without_a_position_the_log_is_tied_to_its_start(clean):
+    """Without x the log starts at x = 0 of its terrain: the first segment's X is held there
+    and every chain of segments is tied to the one before it in X (the links across the
+    chain cuts, here every second), so no chain can slide along the ground. Started at the
+    truth, every segment then stays within a few centimetres of the true X, and the
+    estimates at the noise level."""
+    noisy = _log(clean, 0.01, 5, False)
+    noisy.columns.pop("x")
+    res = fit_logs([noisy], fit=FIT, init=TRUTH, holdout=0.25, chain_seconds=1.0)
+    pb = res.problem
+    states = res.x[pb.P:].reshape(pb.S, pb.N)
+    train = np.setdiff1d(np.arange(pb.S), res.validation_segments)
+    assert pb.held[0, 0] and states[0, 0] == 0.0 and not pb.held[1:].any()
+    _, end = pb.predictions(res.x[:pb.P], states)
+    across = [k for k in train[:-1] if not pb.link_components[k].all()]
+    assert len(across) >= 2 and all(pb.next_index[list(pb.valid_next).index(k)] == k + 1
+                                     for k in across)
+    gap = np.array([states[k + 1, 0] - end[k, 0] for k in across])
+    true_x = np.interp(pb.seg.t[train, 0], clean.t, clean.columns["x"])
+    print("\nX at the cuts' links", gap, "X error", states[train, 0] - true_x)
+    assert np.all(np.abs(gap) < 0.01)
+    assert np.all(np.abs(states[train, 0] - true_x) < 0.05)
+    z = _z(res)
+    assert all(abs(v) < 3.5 for v in z.values()), z

@@ -120,6 +120,18 @@ def required_inputs(meta) -> tuple[str, ...]:
     return tuple(c for c in PLANAR_INPUTS if not (c == "torque_arm" and meta.get("arm_locked")))
 
 
+def unmeasured_positions(log) -> tuple[int, ...]:
+    # X alone: the chassis height and pitch move about their static sag, not along a path.
+    return () if "x" in log.columns else (0,)
+
+
+def unseen_states(log) -> tuple[int, ...]:
+    # The struts pin the chassis's height and pitch to the terrain under the wheels, but
+    # neither where along it the rover is nor the arm's angle.
+    return tuple(STATE_NAMES.index(q) for q, rate in (("x", "vx"), ("arm", "arm_rate"))
+                 if q not in log.columns and rate not in log.columns)
+
+
 def identification(rollout) -> Identification:
     """The planar rover's identification; rollout: the variant the fit rolls out."""
     return Identification(
@@ -129,4 +141,5 @@ def identification(rollout) -> Identification:
         # discrepancy that counts as one standard deviation of the penalty.
         continuity_scale=np.array([1e-3, 1e-4, 1e-4, 1e-4, 1e-3, 1e-3, 1e-3, 1e-3, 1e-2, 1e-2]),
         guess_states=guess_states, default_fit=("K_F", "K_R", "C_F", "C_R", "C_x", "mu"),
-        required_inputs=required_inputs, rollout=rollout)
+        required_inputs=required_inputs, rollout=rollout,
+        unmeasured_positions=unmeasured_positions, unseen_states=unseen_states)
