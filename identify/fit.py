@@ -93,6 +93,9 @@ _RESTART_RMS = 2.0
 _RESTART_ITERATIONS = 8
 # Rounds of restarts and least squares at most (see step 3 of fit_logs).
 _RESTART_ROUNDS = 3
+# Fresh starts at most (step 5 of fit_logs): another one follows only one that lowered the
+# cost, from the parameters it moved to.
+_FRESH_ROUNDS = 2
 # --method lbfgs: L-BFGS iterations per Levenberg-Marquardt iteration of a stage's budget
 # (an L-BFGS iteration learns one curvature pair; an LM iteration solves the Gauss-Newton
 # model exactly).
@@ -477,8 +480,10 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     # A state the logs see only through the rest of the rover can sit in a wrong basin at
     # residuals equal to the noise (the parameters absorb it): such logs always take it.
     unseen = any(rover.identification.unseen_states(lg) for lg in logs)
-    if unseen or _unexplained(problem, result.x, seg.mask & ~validation[:, None, None],
-                              reference, noise_known):
+    for _ in range(_FRESH_ROUNDS):
+        if not (unseen or _unexplained(problem, result.x, seg.mask & ~validation[:, None, None],
+                                       reference, noise_known)):
+            break
         theta = result.x[:P]
         train = np.nonzero(~validation)[0]
         say("fresh segment states (fitted parameters held)")
@@ -498,8 +503,9 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
         trial = solve(robust.x, free_train, train_rows, max_iter)
         iterations += robust.iterations + trial.iterations
         history += robust.history + trial.history
-        if trial.cost < result.cost:
-            result = trial
+        if not trial.cost < result.cost:
+            break
+        result = trial
     restarted = [(s_, a, b) for s_, (a, b) in sorted(restarted.items())]
     if not noise_known:
         # Second pass: noise levels from the residual RMS of each channel (the right weights
