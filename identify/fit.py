@@ -13,8 +13,9 @@ measured columns, default --fit) is the rover model's `identification` (rover_ja
 3. Minimise with Levenberg-Marquardt on the autodiff Jacobian (default) or Adam + L-BFGS:
    robust continuation stages on the continuity weight, restarts of segments left far from
    their samples, then plain least squares, the parameters within a factor of their start;
-   where the residuals are not explained then, every segment's states afresh from their
-   guesses at the fitted parameters, and the fit again from there.
+   where the residuals are not explained then, or the logs leave a state unseen, every
+   segment's states afresh from their guesses at the fitted parameters, and the fit again
+   from there (twice where the first lowers the cost).
 4. Hold out the last part of each log (`holdout`): after the fit, only the held-out
    segments' states are fitted with the parameters fixed, and their RMS is the
    validation error.
@@ -469,13 +470,15 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
             break
         result = trial
         x_start = result.x
-    # 5. A fresh start where the fit does not explain the data: every training segment's
-    # states from its guesses again, now at the fitted parameters, then the last robust stage
-    # and least squares; the lower cost is kept. A state the data see only through the rest
-    # of the rover can be carried into a wrong basin at the start values and held there by
-    # the parameters, which then fit it: an unlogged arm replayed under its logged torque
-    # drifts from its unstable pose at the servo's angle to the stable mirror pose below
-    # the horizontal, whose chassis loads differ a little (docs/design/identification.md).
+    # 5. A fresh start where the fit does not explain the data or the logs leave a state
+    # unseen: every training segment's states from its guesses again, now at the fitted
+    # parameters, then the last robust stage and least squares; the lower cost is kept, and
+    # where it was the fresh start's, another follows from the parameters it moved to. A
+    # state the data see only through the rest of the rover can be carried into a wrong
+    # basin at the start values and held there by the parameters, which then fit it: an
+    # unlogged arm replayed under its logged torque drifts from its unstable pose at the
+    # servo's angle to the stable mirror pose below the horizontal, whose chassis loads
+    # differ a little (docs/design/identification.md).
     reference = (dict(zip(channels, map(float, sigma))) if noise_known else sample_noise)
     # A state the logs see only through the rest of the rover can sit in a wrong basin at
     # residuals equal to the noise (the parameters absorb it): such logs always take it.
