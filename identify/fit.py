@@ -15,9 +15,11 @@ measured columns, default --fit) is the rover model's `identification` (rover_ja
    their samples, then plain least squares, the parameters within a factor of their start;
    where the residuals are not explained then, or the logs leave a state unseen, every
    segment's states afresh from their guesses at the fitted parameters, and the fit again
-   from there (twice where the first lowers the cost).
+   from there (twice where the first lowers the cost); then restarts once more at the
+   fitted parameters, on a log without a position with runs of segments shifted along it.
 4. Hold out the last part of each log (`holdout`): after the fit, only the held-out
-   segments' states are fitted with the parameters fixed, and their RMS is the
+   segments' states are fitted with the parameters fixed (a position the log does not
+   measure carried on from the training part by the model), and their RMS is the
    validation error.
 5. Gauss-Newton covariance (a sandwich widened for residuals correlated in time),
    intervals and identifiability at the optimum, and a verdict on whether the model
@@ -53,7 +55,13 @@ from .data import (
 )
 from .jacobian import gram, restrict, rmatvec, scale_rows
 from .problem import Problem
-from .segment_states import chain_from_previous, initial_states, segment_rms
+from .segment_states import (
+    carried_states,
+    chain_from_previous,
+    initial_states,
+    segment_rms,
+    shift_unmeasured,
+)
 from .solvers import (
     column_floor,
     huber_residuals,
@@ -336,8 +344,8 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
         sigma = np.array([sample_noise[c] for c in channels])
 
     k_t = init_sensors.get(sensors.K_T) if sensors.K_T in fit else k_t_fixed
-    problem = Problem(seg, base, fit, sigma, substeps, scheme, k_t=k_t)
-    problem.link_components, problem.held = link_components, held
+    problem = Problem(seg, base, fit, sigma, substeps, scheme, k_t=k_t,
+                      link_components=link_components, held=held)
     P = problem.P
     N = problem.N
     rows_per_seg = seg.mask[0].size
@@ -433,43 +441,57 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     # next round, from the better parameters, places more. Rounds stop when no segment
     # moves or the cost does not fall.
     restarted: dict = {}
-    result = None
-    for round_ in range(_RESTART_ROUNDS):
-        theta = x_start[:P]
-        states = x_start[P:].reshape(S, N).copy()
-        rms_seg = segment_rms(problem, theta, states)
-        bad = np.nonzero((rms_seg > _RESTART_RMS) & ~validation)[0]
-        moved = []
-        if bad.size:
-            say(f"restarting {bad.size} segment(s) from their guesses")
-            out = initial_states(problem, theta, seg.state_candidates, bad, _RESTART_ITERATIONS,
-                                 huber_k=_HUBER_K, restart_rms=_RESTART_RMS, states=states)
-            state_evaluations += out.iterations
-            better = bad[out.rms[bad] < rms_seg[bad]]
-            states[better] = out.states[better]
-            # A segment's RMS depends on its own start state alone.
-            rms_now = rms_seg.copy()
-            rms_now[better] = out.rms[better]
-            states, rms_now, n_eval, chained = chain_from_previous(
-                problem, theta, states, rms_now, bad, _RESTART_RMS, _RESTART_ITERATIONS,
-                _HUBER_K)
-            state_evaluations += n_eval
-            moved = sorted(set(better.tolist()) | set(chained))
-            for s_ in moved:
-                first_rms = restarted.get(s_, (rms_seg[s_],))[0]
-                restarted[s_] = (float(first_rms), float(rms_now[s_]))
-        if result is not None and not moved:
-            break
-        say("final least squares" if round_ == 0 else
-            f"final least squares (round {round_ + 1})")
-        trial = solve(np.concatenate([theta, states.ravel()]), free_train, train_rows,
-                      max_iter)
-        iterations += trial.iterations
-        history += trial.history
-        if result is not None and not trial.cost < result.cost:
-            break
-        result = trial
-        x_start = result.x
+
+    def restart_rounds(x_start, result, shift=False):
+        """Steps 3 and 4 from x_start; result: the fit to beat (None: the first least
+        squares is kept whatever its cost); shift: runs of segments are also shifted along
+        the positions the logs do not measure. Returns the best fit."""
+        nonlocal iterations, state_evaluations, history
+        for round_ in range(_RESTART_ROUNDS):
+            theta = x_start[:P]
+            states = x_start[P:].reshape(S, N).copy()
+            rms_seg = segment_rms(problem, theta, states)
+            bad = np.nonzero((rms_seg > _RESTART_RMS) & ~validation)[0]
+            moved = []
+            if bad.size:
+                say(f"restarting {bad.size} segment(s) from their guesses")
+                out = initial_states(problem, theta, seg.state_candidates, bad, _RESTART_ITERATIONS,
+                                     huber_k=_HUBER_K, restart_rms=_RESTART_RMS, states=states)
+                state_evaluations += out.iterations
+                better = bad[out.rms[bad] < rms_seg[bad]]
+                states[better] = out.states[better]
+                # A segment's RMS depends on its own start state alone.
+                rms_now = rms_seg.copy()
+                rms_now[better] = out.rms[better]
+                states, rms_now, n_eval, chained = chain_from_previous(
+                    problem, theta, states, rms_now, bad, _RESTART_RMS, _RESTART_ITERATIONS,
+                    _HUBER_K)
+                state_evaluations += n_eval
+                shifted = []
+                if shift and seg.unmeasured is not None:
+                    states, rms_now, n_eval, shifted = shift_unmeasured(
+                        problem, theta, states, rms_now, np.nonzero(~validation)[0],
+                        seg.unmeasured, _RESTART_RMS, _RESTART_ITERATIONS, _HUBER_K)
+                    state_evaluations += n_eval
+                moved = sorted(set(better.tolist()) | set(chained) | set(shifted))
+                for s_ in moved:
+                    first_rms = restarted.get(s_, (rms_seg[s_],))[0]
+                    restarted[s_] = (float(first_rms), float(rms_now[s_]))
+            if result is not None and not moved:
+                break
+            say("final least squares" if round_ == 0 else
+                f"final least squares (round {round_ + 1})")
+            trial = solve(np.concatenate([theta, states.ravel()]), free_train, train_rows,
+                          max_iter)
+            iterations += trial.iterations
+            history += trial.history
+            if result is not None and not trial.cost < result.cost:
+                break
+            result = trial
+            x_start = result.x
+        return result
+
+    result = restart_rounds(x_start, None)
     # 5. A fresh start where the fit does not explain the data or the logs leave a state
     # unseen: every training segment's states from its guesses again, now at the fitted
     # parameters, then the last robust stage and least squares; the lower cost is kept, and
@@ -483,6 +505,7 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     # A state the logs see only through the rest of the rover can sit in a wrong basin at
     # residuals equal to the noise (the parameters absorb it): such logs always take it.
     unseen = any(rover.identification.unseen_states(lg) for lg in logs)
+    fresh_kept = False
     for _ in range(_FRESH_ROUNDS):
         if not (unseen or _unexplained(problem, result.x, seg.mask & ~validation[:, None, None],
                                        reference, noise_known)):
@@ -509,6 +532,13 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
         if not trial.cost < result.cost:
             break
         result = trial
+        fresh_kept = True
+        # Restarts of the segments it leaves far from their samples, now at parameters
+        # that place the others; on a log without a position, runs of segments shifted
+        # along it too (at start values far off the model's carry is no guide to where).
+        result = restart_rounds(result.x, result, shift=True)
+    if not fresh_kept and seg.unmeasured is not None:
+        result = restart_rounds(result.x, result, shift=True)
     restarted = [(s_, a, b) for s_, (a, b) in sorted(restarted.items())]
     if not noise_known:
         # Second pass: noise levels from the residual RMS of each channel (the right weights
@@ -564,13 +594,23 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
                              _VALIDATION_ITERATIONS, huber_k=None, restart_rms=_RESTART_RMS,
                              states=states)
         state_evaluations += out.iterations
-        held, held_rms = out.states, out.rms
+        refit, refit_rms = out.states, out.rms
         # A held-out segment still far from its samples starts again where the fitted model
-        # carries the segment before it (identify/segment_states.py).
-        held, held_rms, n_eval, _ = chain_from_previous(problem, theta, held, held_rms, val,
-                                                        _RESTART_RMS, _VALIDATION_ITERATIONS)
+        # carries the segment before it (identify/segment_states.py); a position the log
+        # does not measure is always carried on from the training part and held there, as
+        # the fit tied it to the log's start.
+        carried = np.zeros_like(held) if seg.unmeasured is None else seg.unmeasured.copy()
+        carried &= validation[:, None]
+        carry = val[carried[val].any(axis=1)]
+        refit, refit_rms, n_eval, _ = chain_from_previous(
+            problem, theta, refit, refit_rms, np.setdiff1d(val, carry), _RESTART_RMS,
+            _VALIDATION_ITERATIONS)
         state_evaluations += n_eval
-        x = np.concatenate([theta, held.ravel()])
+        if carry.size:
+            refit, _, n_eval = carried_states(problem, theta, refit, carry, carried,
+                                              _VALIDATION_ITERATIONS)
+            state_evaluations += n_eval
+        x = np.concatenate([theta, refit.ravel()])
         pred, _ = problem.predictions(x[:P], x[P:].reshape(S, N))
         m = seg.mask & validation[:, None, None]
         validation_rms = _rms(pred, seg.y, m, channels)

@@ -133,9 +133,14 @@ class Problem:
 
     def __init__(self, segments: Segments, base, fit_names: tuple[str, ...],
                  sigma: np.ndarray, substeps: int, scheme: str = "imex",
-                 continuity_weight: float = 1.0, k_t: float | None = None):
+                 continuity_weight: float = 1.0, k_t: float | None = None,
+                 link_components: np.ndarray | None = None, held: np.ndarray | None = None):
         """k_t: the motor constant [N m/A] of logs that record currents: its start value
-        when `k_t` is fitted, else its fixed value."""
+        when `k_t` is fitted, else its fixed value. link_components (S, N): which components
+        of a segment's link to the next one count (default all: a link across a chain cut
+        ties the unmeasured positions alone); held (S, N): which start-state components
+        stay at their start values (default none: the log's start in an unmeasured
+        position is held)."""
         self.seg = segments
         self.rover: RoverModel = segments.rover
         self.N = self.rover.identification.state_size
@@ -161,11 +166,9 @@ class Problem:
         self.P = len(self.names)
         self.valid_next = np.nonzero(segments.next_segment >= 0)[0]
         self.next_index = segments.next_segment[self.valid_next]
-        # (S, N): which components of a segment's link to the next one count (a link across
-        # a chain cut ties the unmeasured positions alone), and which start-state components
-        # are held at their start values (the log's start in an unmeasured position).
-        self.link_components = np.ones((S, self.N), bool)
-        self.held = np.zeros((S, self.N), bool)
+        self.link_components = (np.ones((S, self.N), bool) if link_components is None
+                                else np.asarray(link_components, bool))
+        self.held = np.zeros((S, self.N), bool) if held is None else np.asarray(held, bool)
         terrains = terrain_mod.stack_terrains(segments.terrains)
         self._terrains = jax.tree_util.tree_map(lambda a: a[segments.terrain_index], terrains)
         self._inputs = Inputs(t=jnp.asarray(segments.t), dt=jnp.asarray(segments.dt),

@@ -22,6 +22,14 @@ import numpy as np
 
 from .solvers import huber_residuals
 
+# The shifts `shift_unmeasured` tries along an unmeasured position: a grid of this step over
+# +-(floor + rate * distance from the log's origin) [m], the carry's drift growing with the
+# distance rolled.
+_SHIFT_STEP = 0.02
+_SHIFT_FLOOR = 0.1
+_SHIFT_RATE = 0.1
+_SHIFT_STARTS = 3
+
 
 @dataclasses.dataclass
 class StatesFit:
@@ -54,11 +62,12 @@ def _rms(problem, r, slots):
 
 def fit_segment_states(problem, theta, states, segments=None, max_iter: int = 15,
                        huber_k: float | None = None, candidates: np.ndarray | None = None,
-                       ftol: float = 1e-6) -> StatesFit:
+                       ftol: float = 1e-6, held: np.ndarray | None = None) -> StatesFit:
     """The start states of `segments` (default all) fitted with the parameters `theta` held,
     from `states` or, given `candidates` (K, S, N), from every candidate side by side (a
     multi-start in the compiled programs' slots), keeping per segment the fitted start with
-    the lowest data RMS. Returns all segments' states, the fitted ones replaced."""
+    the lowest data RMS. held (S, N): the components kept at their start values (default
+    the problem's). Returns all segments' states, the fitted ones replaced."""
     S = problem.S
     states = np.array(states, dtype=float)
     segs = np.arange(S) if segments is None else np.asarray(segments, int)
@@ -69,7 +78,7 @@ def fit_segment_states(problem, theta, states, segments=None, max_iter: int = 15
         slots = np.tile(segs, K)
         starts = candidates[:, segs].reshape(K * len(segs), -1)
     fitted, rms, evaluations = solve_slots(problem, theta, starts, slots, max_iter, huber_k,
-                                           ftol)
+                                           ftol, held)
     rms_all = np.full(S, np.nan)
     for m, s in enumerate(slots):
         if not rms[m] >= rms_all[s]:  # also where rms_all is still NaN
@@ -84,13 +93,14 @@ def fit_segment_states(problem, theta, states, segments=None, max_iter: int = 15
 
 
 def solve_slots(problem, theta, starts, slots, max_iter: int = 15,
-                huber_k: float | None = None, ftol: float = 1e-6):
+                huber_k: float | None = None, ftol: float = 1e-6,
+                held: np.ndarray | None = None):
     """Levenberg-Marquardt on M start states (M, N) of segments `slots` (M,), one damping
     per slot, parameters `theta` held. Each iteration is one evaluation of the fit's
     Jacobian program per S slots and one of its residual program for the trial states; a
     slot's step is accepted or rejected on its own cost alone, so a start far from its
     optimum does not hold back the others. Returns the fitted starts, their data RMS [noise
-    std] and the number of Jacobian evaluations."""
+    std] and the number of Jacobian evaluations. held (S, N): as in `fit_segment_states`."""
     slots = np.asarray(slots, int)
     states = np.array(starts, dtype=float)
     M, N = states.shape
@@ -108,15 +118,17 @@ def solve_slots(problem, theta, starts, slots, max_iter: int = 15,
         c = 0.5 * np.sum(p * p, axis=1)
         return np.where(np.isfinite(c), c, np.inf)
 
-    # A held component (problem.held) keeps its start value: its column is taken out.
-    free = ~problem.held[slots]
+    # A held component keeps its start value: its column is taken out.
+    free = ~(problem.held if held is None else held)[slots]
+    holding = not free.all()
     r, J = evaluate(states)
     cost = 0.5 * np.sum(r * r, axis=1)
     evaluations = 1
     for _ in range(max_iter):
         if not active.any():
             break
-        J = J * free[:, None, :]
+        if holding:
+            J = J * free[:, None, :]
         A = np.einsum("srn,srm->snm", J, J) + np.eye(N)[None] * ~free[:, :, None]
         g = np.einsum("srn,sr->sn", J, r)
         diag = np.einsum("snn->sn", A)
@@ -219,3 +231,96 @@ def chain_from_previous(problem, theta, states, rms, segments, threshold: float,
             changed.append(v)
             end = None
     return states, rms, evaluations, changed
+
+
+def carried_states(problem, theta, states, segments, carried, max_iter: int = 10):
+    """Each of `segments` (in time order) refitted with its `carried` (S, N) components held
+    at the end state the model `theta` carries the segment before it (of the same log) to,
+    the other components started there and at `states`, the better fit kept. For what the
+    log does not measure, the model rolled on from the segments before is the only
+    estimate, and a solve left free to move it could slide it to wherever the samples fit
+    best (docs/design/identification.md). Returns the states, their data RMS [noise std]
+    (NaN for the segments not fitted) and the number of Jacobian evaluations."""
+    states = np.array(states, dtype=float)
+    rms = np.full(problem.S, np.nan)
+    log_index = problem.seg.log_index
+    held = problem.held | carried
+    evaluations = 0
+    for v in sorted(int(s) for s in segments):
+        prev = v - 1
+        if prev < 0 or log_index[prev] != log_index[v]:
+            continue
+        end = problem.predictions(theta, states)[1][prev]
+        candidates = np.stack([states, states])
+        candidates[0, v] = end
+        candidates[1, v] = np.where(carried[v], end, states[v])
+        out = fit_segment_states(problem, theta, states, [v], max_iter, candidates=candidates,
+                                 held=held)
+        evaluations += out.iterations
+        states[v], rms[v] = out.states[v], out.rms[v]
+    return states, rms, evaluations
+
+
+def shift_unmeasured(problem, theta, states, rms, segments, unmeasured, threshold: float,
+                     max_iter: int = 8, huber_k: float | None = None, tries: int = 3):
+    """In each log, from the first of `segments` (in time order) still above `threshold`
+    [noise std] on: that segment and every later one of its log shifted together along its
+    `unmeasured` (S, N) components by the shift of a grid whose rollouts fit those segments
+    best (robust cost; the few best local minima of the grid, each), then refitted
+    states-only; the best refit kept where it lowers their total data cost. Then the same from the next segment still above the threshold, up to `tries`
+    times per log. A log without a position places its segments on the terrain by the model
+    rolled on from its start; where that carry went wrong (a spin-out the parameters do not
+    yet reproduce) every later segment sits in a wrong match of its struts to the terrain,
+    a bump's length away, which neither a solve nor the restart from the segment before can
+    leave (docs/design/identification.md). Returns the states, their RMS, the number of
+    Jacobian evaluations and the segments changed."""
+    states = np.array(states, dtype=float)
+    rms = np.array(rms, dtype=float)
+    log_index = problem.seg.log_index
+    segments = np.array(sorted(int(s) for s in segments))
+    shiftable = unmeasured & ~problem.held
+    evaluations, changed = 0, []
+    for li in np.unique(log_index[segments]):
+        mine = segments[log_index[segments] == li]
+        done = 0
+        k = 0
+        while done < tries:
+            bad = mine[(mine >= k) & (rms[mine] > threshold) & shiftable[mine].any(axis=1)]
+            if not bad.size:
+                break
+            k = int(bad[0])
+            run = mine[mine >= k]
+            done += 1
+            travelled = float(np.max(np.abs(states[run][shiftable[run]])))
+            span = _SHIFT_FLOOR + _SHIFT_RATE * travelled
+            n = int(np.ceil(span / _SHIFT_STEP))
+            grid = span / n * np.arange(-n, n + 1)
+            candidates = np.repeat(states[None], grid.size, axis=0)
+            candidates[:, run] += grid[:, None, None] * shiftable[run][None]
+            cost = candidate_costs(problem, theta, candidates, huber_k)[:, run].sum(axis=1)
+            # The grid's rollouts keep the other states, so the cost only ranks the shifts:
+            # the lowest few local minima are refitted (side by side), the no-shift left out.
+            padded = np.r_[np.inf, cost, np.inf]
+            minima = np.nonzero((cost <= padded[:-2]) & (cost <= padded[2:])
+                                & np.isfinite(cost))[0]
+            minima = minima[minima != n]
+            minima = minima[np.argsort(cost[minima])][:_SHIFT_STARTS]
+            if not minima.size:
+                k += 1
+                continue
+            starts = candidates[minima][:, run].reshape(-1, states.shape[1])
+            fitted, fitted_rms, n_eval = solve_slots(problem, theta, starts,
+                                                     np.tile(run, minima.size), max_iter,
+                                                     huber_k)
+            evaluations += n_eval
+            # The run moves as one, from the shift that fits it best: it is the chain's
+            # place that was wrong, and a run half shifted breaks its links.
+            counted = np.maximum(problem.seg.mask.reshape(problem.S, -1).sum(1), 1)[run]
+            totals = (counted * fitted_rms.reshape(minima.size, run.size) ** 2).sum(axis=1)
+            best = int(np.argmin(totals))
+            if totals[best] < np.sum(counted * rms[run] ** 2):
+                states[run] = fitted.reshape(minima.size, run.size, -1)[best]
+                rms[run] = fitted_rms.reshape(minima.size, run.size)[best]
+                changed += run.tolist()
+            k += 1
+    return states, rms, evaluations, sorted(set(changed))

@@ -166,15 +166,22 @@ def test_a_segment_far_from_its_samples_starts_again_where_the_model_carries_the
     np.testing.assert_array_equal(out[2], states[2])
 
 
-def test_without_a_position_the_log_is_tied_to_its_start(clean):
-    """Without x the log starts at x = 0 of its terrain: the first segment's X is held there
-    and every chain of segments is tied to the one before it in X (the links across the
-    chain cuts, here every second), so no chain can slide along the ground. Started at the
-    truth, every segment then stays within a few centimetres of the true X, and the
-    estimates at the noise level."""
+@pytest.fixture(scope="module")
+def without_x(clean):
+    """A fit from the truth of the log without x, its chains cut every second."""
     noisy = _log(clean, 0.01, 5, False)
     noisy.columns.pop("x")
-    res = fit_logs([noisy], fit=FIT, init=TRUTH, holdout=0.25, chain_seconds=1.0)
+    return fit_logs([noisy], fit=FIT, init=TRUTH, holdout=0.25, chain_seconds=1.0)
+
+
+def test_without_a_position_the_log_is_tied_to_its_start(clean, without_x):
+    """Without x the log starts at x = 0 of its terrain: the first segment's X is held there
+    and every chain of segments is tied to the one before it in X (the links across the
+    chain cuts, here every second), so no chain can slide along the ground; the held-out
+    segments' X is carried on from the training part. Started at the truth, every segment
+    then stays within a few centimetres of the true X, and the estimates at the noise
+    level."""
+    res = without_x
     pb = res.problem
     states = res.x[pb.P:].reshape(pb.S, pb.N)
     train = np.setdiff1d(np.arange(pb.S), res.validation_segments)
@@ -188,5 +195,40 @@ def test_without_a_position_the_log_is_tied_to_its_start(clean):
     print("\nX at the cuts' links", gap, "X error", states[train, 0] - true_x)
     assert np.all(np.abs(gap) < 0.01)
     assert np.all(np.abs(states[train, 0] - true_x) < 0.05)
+    # The held-out segments' X is carried on from the training part by the model and held.
+    val = res.validation_segments
+    true_val = np.interp(pb.seg.t[val, 0], clean.t, clean.columns["x"])
+    print("held-out X error", states[val, 0] - true_val)
+    np.testing.assert_allclose(states[val, 0], end[val - 1, 0], rtol=0, atol=1e-9)
+    assert np.all(np.abs(states[val, 0] - true_val) < 0.05)
+    assert all(res.validation_rms[c] < 1.5 * res.rms[c] for c in res.rms), res.validation_rms
     z = _z(res)
     assert all(abs(v) < 3.5 for v in z.values()), z
+
+
+def test_a_run_of_segments_a_bump_away_is_shifted_back(clean, without_x):
+    """Every segment from the one where the rough ground begins on placed 0.15 m ahead (where
+    a carry through a spin-out the model does not yet reproduce leaves them): the grid of
+    shifts finds the way back, and the refitted segments end as close to their samples as
+    the true states; the segments before are left alone."""
+    from identify.segment_states import segment_rms, shift_unmeasured
+
+    pb = without_x.problem
+    theta = pb.theta_of([TRUTH[n] for n in pb.names])
+    names = pb.rover.identification.state_names
+    true = np.stack([np.interp(pb.seg.t[:, 0], clean.t, clean.columns[n]) for n in names], 1)
+    at_truth = segment_rms(pb, theta, true)
+    k = int(np.nonzero(true[:, 0] > 1.9)[0][0])  # ISO 8608 ground: flat below 2 m
+    run = np.arange(k, pb.S)
+    states = true.copy()
+    states[run, 0] += 0.15
+    rms = segment_rms(pb, theta, states)
+    print("\nsegment rms at the truth", at_truth[run], "shifted", rms[run])
+    assert np.all(rms[run] > 2.0) and np.all(at_truth[run] < 1.5)
+    out, out_rms, evaluations, changed = shift_unmeasured(
+        pb, theta, states, rms, np.arange(pb.S), pb.seg.unmeasured, threshold=2.0)
+    print("back", out_rms[run], "X error", out[run, 0] - true[run, 0])
+    assert changed == run.tolist() and evaluations > 0
+    assert np.all(np.abs(out[run, 0] - true[run, 0]) < 0.02)
+    assert np.all(out_rms[run] < 1.05 * at_truth[run])
+    np.testing.assert_array_equal(out[:k], states[:k])
