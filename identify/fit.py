@@ -442,12 +442,12 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     # moves or the cost does not fall.
     restarted: dict = {}
 
-    def restart_rounds(x_start, result, shift=False):
-        """Steps 3 and 4 from x_start; result: the fit to beat (None: the first least
-        squares is kept whatever its cost); shift: runs of segments are also shifted along
-        the positions the logs do not measure. Returns the best fit."""
+    def restart_rounds(x_start, result, shift=False, rounds=_RESTART_ROUNDS):
+        """Steps 3 and 4 from x_start, up to `rounds` rounds; result: the fit to beat (None:
+        the first least squares is kept whatever its cost); shift: runs of segments are also
+        shifted along the positions the logs do not measure. Returns the best fit."""
         nonlocal iterations, state_evaluations, history
-        for round_ in range(_RESTART_ROUNDS):
+        for round_ in range(rounds):
             theta = x_start[:P]
             states = x_start[P:].reshape(S, N).copy()
             rms_seg = segment_rms(problem, theta, states)
@@ -533,12 +533,13 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
             break
         result = trial
         fresh_kept = True
-        # Restarts of the segments it leaves far from their samples, now at parameters
-        # that place the others; on a log without a position, runs of segments shifted
-        # along it too (at start values far off the model's carry is no guide to where).
-        result = restart_rounds(result.x, result, shift=True)
+        # One round of restarts of the segments it leaves far from their samples, now at
+        # parameters that place the others; on a log without a position, runs of segments
+        # shifted along it too (at start values far off the model's carry is no guide to
+        # where). One round: where most segments stay far, more rounds only cost time.
+        result = restart_rounds(result.x, result, shift=True, rounds=1)
     if not fresh_kept and seg.unmeasured is not None:
-        result = restart_rounds(result.x, result, shift=True)
+        result = restart_rounds(result.x, result, shift=True, rounds=1)
     restarted = [(s_, a, b) for s_, (a, b) in sorted(restarted.items())]
     if not noise_known:
         # Second pass: noise levels from the residual RMS of each channel (the right weights
