@@ -137,10 +137,10 @@ class Problem:
                  link_components: np.ndarray | None = None, held: np.ndarray | None = None):
         """k_t: the motor constant [N m/A] of logs that record currents: its start value
         when `k_t` is fitted, else its fixed value. link_components (S, N): which components
-        of a segment's link to the next one count (default all: a link across a chain cut
+        of a segment's link to the next one count (default all; a link across a chain cut
         ties the unmeasured positions alone); held (S, N): which start-state components
-        stay at their start values (default none: the log's start in an unmeasured
-        position is held)."""
+        stay at their start values (default none; the fit holds a log's start in an
+        unmeasured position)."""
         self.seg = segments
         self.rover: RoverModel = segments.rover
         self.N = self.rover.identification.state_size

@@ -55,9 +55,13 @@ def candidate_costs(problem, theta, candidates: np.ndarray, huber_k: float | Non
     return np.array(costs)
 
 
+def _counted(problem, slots):
+    """Counted samples of segments `slots` (at least one)."""
+    return np.maximum(problem.seg.mask.reshape(problem.S, -1).sum(1), 1)[slots]
+
+
 def _rms(problem, r, slots):
-    counted = np.maximum(problem.seg.mask.reshape(problem.S, -1).sum(1), 1)[slots]
-    return np.sqrt(np.sum(r * r, axis=1) / counted)
+    return np.sqrt(np.sum(r * r, axis=1) / _counted(problem, slots))
 
 
 def fit_segment_states(problem, theta, states, segments=None, max_iter: int = 15,
@@ -267,8 +271,8 @@ def shift_unmeasured(problem, theta, states, rms, segments, unmeasured, threshol
     [noise std] on: that segment and every later one of its log shifted together along its
     `unmeasured` (S, N) components by the shift of a grid whose rollouts fit those segments
     best (robust cost; the few best local minima of the grid, each), then refitted
-    states-only; the best refit kept where it lowers their total data cost. Then the same from the next segment still above the threshold, up to `tries`
-    times per log. A log without a position places its segments on the terrain by the model
+    states-only; the best refit kept where it lowers their total data cost. Then the same
+    from the next segment still above the threshold, up to `tries` times per log. A log without a position places its segments on the terrain by the model
     rolled on from its start; where that carry went wrong (a spin-out the parameters do not
     yet reproduce) every later segment sits in a wrong match of its struts to the terrain,
     a bump's length away, which neither a solve nor the restart from the segment before can
@@ -315,7 +319,7 @@ def shift_unmeasured(problem, theta, states, rms, segments, unmeasured, threshol
             evaluations += n_eval
             # The run moves as one, from the shift that fits it best: it is the chain's
             # place that was wrong, and a run half shifted breaks its links.
-            counted = np.maximum(problem.seg.mask.reshape(problem.S, -1).sum(1), 1)[run]
+            counted = _counted(problem, run)
             totals = (counted * fitted_rms.reshape(minima.size, run.size) ** 2).sum(axis=1)
             best = int(np.argmin(totals))
             if totals[best] < np.sum(counted * rms[run] ** 2):
