@@ -37,6 +37,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -191,6 +192,13 @@ def judge_case(case: dict, fit: dict) -> tuple[bool, list[str]]:
     return not kinds, kinds
 
 
+def identify_as_a_user(argv: list[str]) -> int:
+    """`rover-jax identify` in a process of its own, as a user runs it: the compiler options
+    are fixed by a process's first command (`rover_jax.devices.prefer_fast_compile`), so the
+    fit inside this process, after `simulate`, would compile and run differently."""
+    return subprocess.run([sys.executable, "-m", "rover_jax", *argv]).returncode
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -207,8 +215,6 @@ def main(argv=None) -> int:
     if args.summary:
         summary(args.out)
         return 0
-    from rover_jax.cli import main as cli
-
     done = set()
     if os.path.exists(args.out):
         with open(args.out) as fh:
@@ -225,8 +231,8 @@ def main(argv=None) -> int:
             try:
                 path, terrain = make_log(case, d)
                 out = os.path.join(d, "fit.json")
-                rc = cli(["identify", path, "--terrain", terrain, *fit_list, "--json", out,
-                          "--no-plots", "--quiet"])
+                rc = identify_as_a_user(["identify", path, "--terrain", terrain, *fit_list,
+                                         "--json", out, "--no-plots", "--quiet"])
                 fit = json.load(open(out)) if rc == 0 else None
             except Exception as exc:  # a crash is a result of the benchmark, not its end
                 rc, fit = -1, None

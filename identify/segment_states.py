@@ -272,12 +272,14 @@ def shift_unmeasured(problem, theta, states, rms, segments, unmeasured, threshol
     `unmeasured` (S, N) components by the shift of a grid whose rollouts fit those segments
     best (robust cost; the few best local minima of the grid, each), then refitted
     states-only; the best refit kept where it lowers their total data cost. Then the same
-    from the next segment still above the threshold, up to `tries` times per log. A log without a position places its segments on the terrain by the model
-    rolled on from its start; where that carry went wrong (a spin-out the parameters do not
-    yet reproduce) every later segment sits in a wrong match of its struts to the terrain,
-    a bump's length away, which neither a solve nor the restart from the segment before can
-    leave (docs/design/identification.md). Returns the states, their RMS, the number of
-    Jacobian evaluations and the segments changed."""
+    from the next segment still above the threshold, up to `tries` times per log.
+
+    A log without a position places its segments on the terrain by the model rolled on from
+    its start; where that carry went wrong (a spin-out the parameters do not yet reproduce)
+    every later segment sits in a wrong match of its struts to the terrain, a bump's length
+    away, which neither a solve nor the restart from the segment before can leave
+    (docs/design/identification.md). Returns the states, their RMS, the number of Jacobian
+    evaluations and the segments changed."""
     states = np.array(states, dtype=float)
     rms = np.array(rms, dtype=float)
     log_index = problem.seg.log_index
