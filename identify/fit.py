@@ -68,7 +68,12 @@ from .solvers import (
     levenberg_marquardt,
     optax_then_lbfgs,
 )
-from .uncertainty import Uncertainty, gauss_newton_uncertainty, halves_agreement
+from .uncertainty import (
+    Uncertainty,
+    check_profiles,
+    gauss_newton_uncertainty,
+    halves_agreement,
+)
 from .verdict import Verdict, judge, residual_tests
 
 # What `rover-jax identify` runs with no options (its command line takes its defaults from
@@ -156,7 +161,9 @@ class FitResult:
             out["parameters"][n] = {
                 "value": float(self.values[i]),
                 "std": float(u.std[i]) if finite else None,
-                "ci95": [float(u.ci95[i, 0]), float(u.ci95[i, 1])] if finite else [None, None],
+                # null for no bound: a parameter the data do not determine, or the side of
+                # an interval the cost leaves open (identify.uncertainty.check_profiles).
+                "ci95": [float(b) if finite and np.isfinite(b) else None for b in u.ci95[i]],
                 "identifiable": bool(u.identifiable[i]),
                 "start": float(self.start[i]),
             }
@@ -574,6 +581,14 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
                                    problem.values(x[:P]), noise_known,
                                    row_inflation=tau_all[train_rows],
                                    linear=problem.linear, scales=problem.ref_values)
+
+    def training_cost(delta):
+        moved = x.copy()
+        moved[free_train] += delta
+        r = res(moved)[train_rows]
+        return float(r @ r)
+
+    unc = check_profiles(unc, result.jacobian, training_cost)
     # The first and the second half of each log's training segments, each fitted on its own
     # from the joint optimum (one Gauss-Newton step), should agree within their intervals.
     r_all, J_all = problem.residual_and_blocks(x[:P], x[P:].reshape(S, N))

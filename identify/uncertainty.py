@@ -21,6 +21,12 @@ from .jacobian import gram, restrict, rmatvec, scaled_rows
 IDENTIFIABLE_REL_STD = 0.25
 # Singular directions weaker than this fraction of the strongest are treated as unresolved.
 RCOND = 1e-10
+# The profile check (`check_profiles`): each parameter moved this many of its (unwidened)
+# standard deviations, the others and the states along their linearised profile path; where
+# the cost rises by less than this fraction of the quadratic prediction on either side, the
+# data do not bound the parameter there and its interval does not stand.
+PROFILE_STEP = 2.0
+PROFILE_FLAT = 0.25
 
 
 @dataclasses.dataclass
@@ -153,6 +159,51 @@ def gauss_newton_uncertainty(J: np.ndarray, residual: np.ndarray, n_params: int,
     fitted_cov[:, undetermined] = np.nan
     return Uncertainty(names, values, std, rel, ci, corr, sv, evecs, identifiable, scale,
                        statements, fitted_cov, linear)
+
+
+def check_profiles(unc: Uncertainty, J, cost) -> Uncertainty:
+    """The linearised intervals checked against the cost itself. Each identifiable parameter
+    i is moved PROFILE_STEP standard deviations either way, every other unknown along its
+    Gauss-Newton profile path (the least change of the model's output that moves theta_i
+    so: A^+ e_i / (A^+)_ii, A = J^T J over J's free columns), and the sum of squared
+    residuals there, `cost(delta)` with delta over those columns, is held against the rise
+    the quadratic model predicts (PROFILE_STEP^2 times the covariance's scale). A cost that
+    rises by less than PROFILE_FLAT of that on one side is flat there: a tyre that never
+    saturates bounds mu from below and not above (the estimate then wanders along the flat
+    to its edge, where the curvature of the first saturation makes a tight interval that
+    need not cover the truth). Such a parameter is reported as not identifiable, with the
+    side the data leave open and that side of its interval unbounded
+    (docs/design/identification.md)."""
+    P = len(unc.names)
+    candidates = [i for i in range(P) if unc.identifiable[i]]
+    if not candidates:
+        return unc
+    A_pinv = np.linalg.pinv(gram(J), rcond=RCOND, hermitian=True)
+    base = cost(np.zeros(A_pinv.shape[0]))
+    predicted = PROFILE_STEP ** 2 * unc.scale
+    identifiable, statements = unc.identifiable.copy(), list(unc.statements)
+    ci95 = unc.ci95.copy()
+    for i in candidates:
+        var = A_pinv[i, i]
+        if not var > 0:
+            continue
+        path = A_pinv[:, i] / var * PROFILE_STEP * np.sqrt(unc.scale * var)
+        rises = [(cost(sign * path) - base) / predicted for sign in (1.0, -1.0)]
+        flat = [k for k, rise in enumerate(rises) if not rise >= PROFILE_FLAT]
+        if not flat:
+            continue
+        identifiable[i] = False
+        side = ("above" if flat == [0] else "below" if flat == [1] else "either side")
+        # The open side of the interval: unbounded (a physical parameter stays positive).
+        if 0 in flat:
+            ci95[i, 1] = np.inf
+        if 1 in flat:
+            ci95[i, 0] = -np.inf if unc.linear[i] else 0.0
+        statements.append(
+            f"{unc.names[i]}: not identifiable - {PROFILE_STEP:g} std {side} the estimate the "
+            f"cost rises by {min(rises[k] for k in flat):.0%} of what its interval assumes: the "
+            f"data do not bound it {side}")
+    return dataclasses.replace(unc, identifiable=identifiable, statements=statements, ci95=ci95)
 
 
 def halves_agreement(J, residual: np.ndarray, n_params: int, halves, names, values,

@@ -134,14 +134,17 @@ def test_intervals_cover_the_truth_with_coloured_noise(logs):
 
 
 def test_flags_parameters_the_log_cannot_determine(logs):
-    """C_y (cornering stiffness) does not enter the planar model; mu does not matter on a
-    log whose tyres never saturate (the first 2.4 s, before the burst)."""
+    """C_y (cornering stiffness) does not enter the planar model; mu is bounded only from
+    below on a log whose tyres never saturate (the first 2.4 s, before the burst)."""
     clean = logs["clean3"]
     keep = clean.t <= 2.4
     early = Log(columns={k: v[keep] for k, v in clean.columns.items()}, meta=clean.meta,
                 path="early")
     noisy = _with_noise(early, 0.01, 7)
-    res = fit_logs([noisy], fit=("K_F", "C_y", "mu"), holdout=0.0,
+    # The parameters not fitted at the truth: the model is right, so what the flags say is
+    # the log's information, not a misfit (which would also send the fit into its restarts).
+    held = {k: v for k, v in TRUTH.items() if k not in ("K_F", "mu")}
+    res = fit_logs([noisy], fit=("K_F", "C_y", "mu"), holdout=0.0, overrides=held,
                    init={"K_F": TRUTH["K_F"] * 1.05, "mu": TRUTH["mu"]}, max_iter=10)
     u = res.uncertainty
     status = dict(zip(res.names, u.identifiable))
@@ -149,8 +152,14 @@ def test_flags_parameters_the_log_cannot_determine(logs):
     assert status == {"K_F": True, "C_y": False, "mu": False}
     out = res.as_json()["parameters"]
     assert out["C_y"]["std"] is None and out["C_y"]["identifiable"] is False
+    # Tyres that never saturate bound mu from below only: the cost is flat above, which the
+    # check along its profile finds (a linearised interval at the flat's edge need not cover
+    # the truth); the interval is open above and covers it.
     assert out["mu"]["identifiable"] is False
-    assert out["mu"]["std"] is None or out["mu"]["std"] > 0.25 * out["mu"]["value"]
+    lo, hi = out["mu"]["ci95"]
+    assert hi is None and lo < TRUTH["mu"], out["mu"]
+    assert any(s.startswith("mu: not identifiable") and s.endswith("bound it above")
+               for s in u.statements), u.statements
     assert out["K_F"]["std"] < 0.05 * out["K_F"]["value"]
 
 
