@@ -1,0 +1,62 @@
+"""The intervals' check along each parameter's profile (identify.uncertainty.check_profiles) on
+small least-squares problems whose cost is known in closed form: a bowl passes; a cost flat
+on one side of a parameter flags it, names the side and opens that side of its interval."""
+
+import numpy as np
+
+from identify.uncertainty import check_profiles, gauss_newton_uncertainty
+
+rng = np.random.default_rng(0)
+# Two parameters (log space) and three "states", 200 rows of a well-conditioned Jacobian.
+J = rng.normal(size=(200, 5)) * 50.0
+# The residual at the optimum: noise with its component along J's columns fitted away.
+noise = rng.normal(size=200)
+r0 = noise - J @ np.linalg.lstsq(J, noise, rcond=None)[0]
+
+
+def _uncertainty():
+    return gauss_newton_uncertainty(J, r0, 2, ("a", "b"), np.array([2.0, 0.5]), True)
+
+
+def test_a_quadratic_cost_keeps_every_interval():
+    unc = _uncertainty()
+    assert unc.identifiable.all()
+
+    def cost(delta):  # the linear model's own cost: exactly the bowl the intervals assume
+        r = r0 + J @ delta
+        return float(r @ r)
+
+    checked = check_profiles(unc, J, cost)
+    assert checked.identifiable.all()
+    np.testing.assert_array_equal(checked.ci95, unc.ci95)
+    assert checked.statements == unc.statements
+
+
+def test_a_cost_flat_on_one_side_flags_the_parameter_and_opens_that_side():
+    unc = _uncertainty()
+    # Above the estimate, b's residuals stop changing (a tyre force below saturation does not
+    # depend on mu): its column acts only for steps that lower b.
+
+    def cost(delta):
+        d = delta.copy()
+        d[1] = min(d[1], 0.0)
+        r = r0 + J @ d
+        return float(r @ r)
+
+    checked = check_profiles(unc, J, cost)
+    assert list(checked.identifiable) == [True, False]
+    assert np.isinf(checked.ci95[1, 1]) and checked.ci95[1, 0] == unc.ci95[1, 0]
+    np.testing.assert_array_equal(checked.ci95[0], unc.ci95[0])
+    assert checked.statements[-1].startswith("b: not identifiable")
+    assert checked.statements[-1].endswith("do not bound it above"), checked.statements
+
+    # Flat below instead: the lower bound opens to 0 (a physical parameter stays positive).
+    def cost_below(delta):
+        d = delta.copy()
+        d[1] = max(d[1], 0.0)
+        r = r0 + J @ d
+        return float(r @ r)
+
+    below = check_profiles(unc, J, cost_below)
+    assert below.ci95[1, 0] == 0.0 and below.ci95[1, 1] == unc.ci95[1, 1]
+    assert below.statements[-1].endswith("do not bound it below")
