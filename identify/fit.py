@@ -588,7 +588,7 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
         r = res(moved)[train_rows]
         return float(r @ r)
 
-    unc = check_profiles(unc, result.jacobian, training_cost)
+    unc = check_profiles(unc, result.jacobian, result.residual, training_cost)
     # The first and the second half of each log's training segments, each fitted on its own
     # from the joint optimum (one Gauss-Newton step), should agree within their intervals.
     r_all, J_all = problem.residual_and_blocks(x[:P], x[P:].reshape(S, N))

@@ -161,13 +161,16 @@ def gauss_newton_uncertainty(J: np.ndarray, residual: np.ndarray, n_params: int,
                        statements, fitted_cov, linear)
 
 
-def check_profiles(unc: Uncertainty, J, cost) -> Uncertainty:
+def check_profiles(unc: Uncertainty, J, residual: np.ndarray, cost) -> Uncertainty:
     """The linearised intervals checked against the cost itself. Each identifiable parameter
     i is moved PROFILE_STEP standard deviations either way, every other unknown along its
     Gauss-Newton profile path (the least change of the model's output that moves theta_i
     so: A^+ e_i / (A^+)_ii, A = J^T J over J's free columns), and the sum of squared
-    residuals there, `cost(delta)` with delta over those columns, is held against the rise
-    the quadratic model predicts (PROFILE_STEP^2 times the covariance's scale). A cost that
+    residuals there, `cost(delta)` with delta over those columns, less the share of the
+    gradient (2 r^T J delta, r the `residual` at the estimate: a fit stopped short of its
+    minimum tilts the two sides alike, which is the optimiser's verdict, not the data's),
+    is held against the rise the quadratic model predicts (PROFILE_STEP^2 times the
+    covariance's scale). A cost that
     rises by less than PROFILE_FLAT of that on one side is flat there: a tyre that never
     saturates bounds mu from below and not above (the estimate then wanders along the flat
     to its edge, where the curvature of the first saturation makes a tight interval that
@@ -180,6 +183,7 @@ def check_profiles(unc: Uncertainty, J, cost) -> Uncertainty:
         return unc
     A_pinv = np.linalg.pinv(gram(J), rcond=RCOND, hermitian=True)
     base = cost(np.zeros(A_pinv.shape[0]))
+    gradient = rmatvec(J, np.asarray(residual))
     predicted = PROFILE_STEP ** 2 * unc.scale
     identifiable, statements = unc.identifiable.copy(), list(unc.statements)
     ci95 = unc.ci95.copy()
@@ -188,7 +192,8 @@ def check_profiles(unc: Uncertainty, J, cost) -> Uncertainty:
         if not var > 0:
             continue
         path = A_pinv[:, i] / var * PROFILE_STEP * np.sqrt(unc.scale * var)
-        rises = [(cost(sign * path) - base) / predicted for sign in (1.0, -1.0)]
+        tilt = 2.0 * float(gradient @ path)
+        rises = [(cost(sign * path) - base - sign * tilt) / predicted for sign in (1.0, -1.0)]
         flat = [k for k, rise in enumerate(rises) if not rise >= PROFILE_FLAT]
         if not flat:
             continue
@@ -201,7 +206,7 @@ def check_profiles(unc: Uncertainty, J, cost) -> Uncertainty:
             ci95[i, 0] = -np.inf if unc.linear[i] else 0.0
         statements.append(
             f"{unc.names[i]}: not identifiable - {PROFILE_STEP:g} std {side} the estimate the "
-            f"cost rises by {min(rises[k] for k in flat):.0%} of what its interval assumes: the "
+            f"cost curves up by {min(rises[k] for k in flat):.0%} of what its interval assumes: the "
             f"data do not bound it {side}")
     return dataclasses.replace(unc, identifiable=identifiable, statements=statements, ci95=ci95)
 
