@@ -30,7 +30,8 @@ def table(result: FitResult, truth: dict | None = None) -> str:
         head += f" {'truth':>11} {'error':>8}"
     lines = [head, "-" * len(head)]
     for i, n in enumerate(result.names):
-        ci = f"[{_fmt(u.ci95[i, 0])}, {_fmt(u.ci95[i, 1])}]" if np.isfinite(u.std[i]) else "not identifiable"
+        lo, hi = (_fmt(b) if np.isfinite(b) else "open" for b in u.ci95[i])
+        ci = f"[{lo}, {hi}]" if np.isfinite(u.std[i]) else "not identifiable"
         row = (f"{n:<{w}} {_fmt(result.values[i]):>12} {_fmt(u.std[i]):>11} {ci:>27} "
                f"{_fmt(result.start[i]):>11}")
         if truth and n in truth and is_sensor(n):  # a sensor parameter's error in its units

@@ -14,6 +14,7 @@ import pytest
 from _fit_checks import covariance_agrees
 
 from identify.fit import fit_logs
+from identify.report import table
 from rover_jax.cli import main
 from rover_jax.logs import PLANAR_OUTPUTS, Log, read_log
 
@@ -161,6 +162,9 @@ def test_flags_parameters_the_log_cannot_determine(logs):
     assert any(s.startswith("mu: not identifiable") and s.endswith("bound it above")
                for s in u.statements), u.statements
     assert out["K_F"]["std"] < 0.05 * out["K_F"]["value"]
+    # The printed report says so too.
+    row = next(line for line in table(res).splitlines() if line.startswith("mu "))
+    assert row.split("[", 1)[1].split("]", 1)[0].endswith(", open"), row
 
 
 def _bad_logs(tmp_path, good: Log):
