@@ -170,13 +170,12 @@ def check_profiles(unc: Uncertainty, J, residual: np.ndarray, cost) -> Uncertain
     gradient (2 r^T J delta, r the `residual` at the estimate: a fit stopped short of its
     minimum tilts the two sides alike, which is the optimiser's verdict, not the data's),
     is held against the rise the quadratic model predicts (PROFILE_STEP^2 times the
-    covariance's scale). A cost that
-    rises by less than PROFILE_FLAT of that on one side is flat there: a tyre that never
-    saturates bounds mu from below and not above (the estimate then wanders along the flat
-    to its edge, where the curvature of the first saturation makes a tight interval that
-    need not cover the truth). Such a parameter is reported as not identifiable, with the
-    side the data leave open and that side of its interval unbounded
-    (docs/design/identification.md)."""
+    covariance's scale). A cost that rises by less than PROFILE_FLAT of that on one side is
+    flat there: a tyre that never saturates bounds mu from below and not above (the
+    estimate then wanders along the flat to its edge, where the curvature of the first
+    saturation makes a tight interval that need not cover the truth). Such a parameter is
+    reported as not identifiable, with the side the data leave open and that side of its
+    interval unbounded (docs/design/identification.md)."""
     P = len(unc.names)
     candidates = [i for i in range(P) if unc.identifiable[i]]
     if not candidates:
@@ -206,8 +205,8 @@ def check_profiles(unc: Uncertainty, J, residual: np.ndarray, cost) -> Uncertain
             ci95[i, 0] = -np.inf if unc.linear[i] else 0.0
         statements.append(
             f"{unc.names[i]}: not identifiable - {PROFILE_STEP:g} std {side} the estimate the "
-            f"cost curves up by {min(rises[k] for k in flat):.0%} of what its interval assumes: the "
-            f"data do not bound it {side}")
+            f"cost curves up by {min(rises[k] for k in flat):.0%} of what its interval "
+            f"assumes: the data do not bound it {side}")
     return dataclasses.replace(unc, identifiable=identifiable, statements=statements, ci95=ci95)
 
 

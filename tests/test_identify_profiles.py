@@ -55,18 +55,22 @@ def test_a_fit_stopped_short_of_its_minimum_is_not_called_flat():
     assert checked.identifiable.all(), checked.statements
 
 
-def test_a_cost_flat_on_one_side_flags_the_parameter_and_opens_that_side():
-    unc = _uncertainty()
-    # Above the estimate, b's residuals stop changing (a tyre force below saturation does not
-    # depend on mu): its column acts only for steps that lower b.
+def _flat_cost(side: float):
+    """The linear model's cost with b's column acting only for steps of b against `side`
+    (+1: flat above the estimate, as a tyre force below saturation does not depend on mu)."""
 
     def cost(delta):
         d = delta.copy()
-        d[1] = min(d[1], 0.0)
+        d[1] = min(d[1] * side, 0.0) * side
         r = r0 + J @ d
         return float(r @ r)
 
-    checked = check_profiles(unc, J, r0, cost)
+    return cost
+
+
+def test_a_cost_flat_on_one_side_flags_the_parameter_and_opens_that_side():
+    unc = _uncertainty()
+    checked = check_profiles(unc, J, r0, _flat_cost(+1.0))
     assert list(checked.identifiable) == [True, False]
     assert np.isinf(checked.ci95[1, 1]) and checked.ci95[1, 0] == unc.ci95[1, 0]
     np.testing.assert_array_equal(checked.ci95[0], unc.ci95[0])
@@ -74,12 +78,6 @@ def test_a_cost_flat_on_one_side_flags_the_parameter_and_opens_that_side():
     assert checked.statements[-1].endswith("do not bound it above"), checked.statements
 
     # Flat below instead: the lower bound opens to 0 (a physical parameter stays positive).
-    def cost_below(delta):
-        d = delta.copy()
-        d[1] = max(d[1], 0.0)
-        r = r0 + J @ d
-        return float(r @ r)
-
-    below = check_profiles(unc, J, r0, cost_below)
+    below = check_profiles(unc, J, r0, _flat_cost(-1.0))
     assert below.ci95[1, 0] == 0.0 and below.ci95[1, 1] == unc.ci95[1, 1]
     assert below.statements[-1].endswith("do not bound it below")
