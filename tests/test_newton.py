@@ -85,6 +85,34 @@ def test_spin_solve_batched_equals_each_rover_alone():
     assert float(jnp.min(jnp.abs(batched - qs[:, 10:12]))) > 1e-4  # the solves moved the rates
 
 
+def test_spin_solve_converges_for_a_stiff_tyre_started_anywhere():
+    """The planar spin solve at 50x the paper's C_x (a fit's search can go there), near
+    standstill, under strong torques and from guesses off the solution: the spin equation
+    holds to rounding. With a budget of 13 iterations its residual was 3e-4 of the rate, and
+    the rollout a discontinuous function of its start."""
+    from rover_jax.tyre import longitudinal_force
+
+    params = P.replace(C_x=P.C_x * 50.0, mu=jnp.asarray(0.3))
+    h = 1e-3 * (1.0 - 2.0**-0.5)
+    law = OpenLoop()
+    R, J_w = model.radii(params), model.wheel_inertias(params)
+
+    def relative_residual(v0, torque_f, torque_r, offset):
+        x = state_vector(initial_state(params, v0))
+        kin = model.kinematics(params, REF, SINE, x[:6], x[6:])
+        base = x[10:12]
+        command = jnp.array([torque_f, torque_r, REF.tau_hold])
+        w = integrators.solve_spin(params, kin, law, command, base, h, base + offset)
+        F = longitudinal_force(kin.tread_speed, R * w, kin.normal_load, kin.mu, params.C_x,
+                               params.v_eps)
+        return (w - base - h * (command[:2] - R * F) / J_w) / (1.0 + jnp.abs(w))
+
+    grid = np.meshgrid([0.0, 0.01, 0.05], [-80.0, 5.0, 80.0], [-60.0, 10.0, 70.0],
+                       [-0.5, 0.0, 0.5], indexing="ij")
+    r = jax.jit(jax.vmap(relative_residual))(*(jnp.asarray(g.ravel()) for g in grid))
+    assert float(jnp.max(jnp.abs(r))) < 1e-12
+
+
 def _saturating(w, a):
     """An increasing residual that saturates like a tyre: w - b - h tanh(k (v - w))."""
     b, h, k, v = a

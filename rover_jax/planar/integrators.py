@@ -40,16 +40,15 @@ from .model import State
 
 _GAMMA = 1.0 - 2.0**-0.5
 _DELTA = 1.0 - 1.0 / (2.0 * _GAMMA)
-# Iteration budgets of the spin Newton loops (first sweep, later sweeps). A loop stops once
-# every wheel has converged: in the bench's open loop (1 ms, float32) the first sweep takes
-# two iterations and a later one one. The caps bind only far from equilibrium: from rest at
-# dt = 2 ms under the `--excite` torques, later sweeps capped at 4 iterations (and one Newton
-# step after the loop, as the solve once took) left 4.5% of their solves unconverged, and the
-# first 10 ms interval's front traction came out -813 N against 139 N with 60 iterations;
-# capped at 6, one solve in 4000 stays unconverged and the traction is 139 N.
-NEWTON_ITERATIONS = 13
+# Iteration budget of each spin Newton loop (`rover_jax.newton`: a loop stops once every
+# wheel has converged, in one to three iterations from a warm start). The budget binds on a
+# start from the saturated branch of a stiff tyre, whose linear zone is a small part of the
+# bracket, so the solve bisects its way in: at 50x the paper's C_x near standstill, 13
+# iterations left residuals of 3e-4 of the spin rate, and the rollout's end state became a
+# discontinuous function of its start (a change of 1e-14 moved it by 45 continuity scales),
+# which a fit's Jacobian cannot follow. 40 bisections shrink any bracket to the tolerance.
+NEWTON_ITERATIONS = 40
 _COUPLING_SWEEPS = 2
-_SWEEP_ITERATIONS = 6
 # Stages 2-3 are traced once (a scan) but unrolled when lowered: XLA on CPU then fuses across
 # them instead of copying the loop carry every iteration. Forward-mode Jacobians compile and
 # run faster with the stages as a loop, so identification uses `ROLLED_STAGES`
@@ -140,11 +139,11 @@ def _implicit_stage(params, ref, terrain, law, command, q, qbd_explicit, base, h
         kin = model.with_rates(params, kin, qbd_explicit + h * react)
         return omega, spin_acc, react, kin
 
-    # The first sweep gets the full Newton budget; later ones start next to the solution
-    # (the coupling moves it by ~1%) and need a few iterations each.
+    # Later sweeps start next to the solution (the coupling moves it by ~1%): their loops
+    # stop after an iteration or two, and the budget binds only where the first one's did.
     carry = sweep((guess, jnp.zeros_like(guess), react_guess, kin), NEWTON_ITERATIONS)
     for _ in range(_COUPLING_SWEEPS - 1):
-        carry = sweep(carry, _SWEEP_ITERATIONS)
+        carry = sweep(carry, NEWTON_ITERATIONS)
     omega, spin_acc, react, kin = carry
     return omega, spin_acc, qbd_explicit + h * react, kin, Mf, react
 
