@@ -25,7 +25,8 @@ class SegmentJacobian:
     respect to those of segment link_next[k].
 
     `scale_rows` multiplies rows in place (the Huber weights); `restrict` selects rows and
-    free columns as `J[np.ix_(rows, free)]` would, without copying the blocks."""
+    free columns as `J[np.ix_(rows, free)]` would (the blocks copied once with the rows
+    left out set to zero)."""
 
     def __init__(self, data_p, data_s, link_p, link_from, link_to, link_seg, link_next,
                  rows=None, free=None):
@@ -59,11 +60,21 @@ class SegmentJacobian:
         return self
 
     def restrict(self, rows, free):
-        """The rows `rows` (None: all) and columns `free` of this J, sharing its blocks."""
+        """The rows `rows` (None: all) and columns `free` of this J."""
         if self.rows is not None or len(self.free) != self.n_cols:
             raise ValueError("restrict applies to the unrestricted Jacobian")
-        return SegmentJacobian(self.data_p, self.data_s, self.link_p, self.link_from,
-                               self.link_to, self.link_seg, self.link_next, rows, free)
+        blocks = (self.data_p, self.data_s, self.link_p, self.link_from, self.link_to)
+        if rows is not None:
+            # The rows left out are set to zero, not multiplied by it: a held-out segment's
+            # rollout may have overflowed at a trial point far off, and NaN * 0 would carry
+            # its NaNs into the normal equations of the rows selected.
+            kept = np.zeros(self.n_rows, bool)
+            kept[np.asarray(rows)] = True
+            data = kept[:self.S * self.R].reshape(self.S, self.R, 1)
+            link = kept[self.S * self.R:].reshape(self.K, self.N)
+            blocks = tuple(np.where(m, b, 0.0) for m, b in
+                           zip((data, data, link[..., None], link[..., None], link), blocks))
+        return SegmentJacobian(*blocks, self.link_seg, self.link_next, rows, free)
 
     def _row_weights(self):
         """0/1 weight of every row of the full J: whether it is among the selected rows."""

@@ -55,6 +55,25 @@ def test_normal_equations_equal_the_dense_ones_after_scaling_and_restriction():
     assert np.abs(J2.gram() - D2.T @ D2).max() <= 1e-13 * np.abs(D2.T @ D2).max()
 
 
+def test_rows_left_out_do_not_reach_the_normal_equations_even_when_not_finite():
+    """A held-out segment's rollout that overflowed (NaN, inf in its rows) leaves J^T J and
+    J^T r of the selected rows what they are without it."""
+    rng = np.random.default_rng(5)
+    J = _blocks(rng)
+    D = _dense_reference(J)
+    J.data_p[4, 2:] = np.nan  # segment 4's data rows, and the link out of it
+    J.data_s[4, 3] = np.inf
+    J.link_from[3, 1] = np.nan
+    out = set(range(4 * J.R, 5 * J.R)) | set(range(J.S * J.R + 3 * J.N, J.S * J.R + 4 * J.N))
+    rows = np.array([i for i in range(J.n_rows) if i not in out])
+    free = np.arange(J.n_cols)
+    Jr, Dr = J.restrict(rows, free), D[np.ix_(rows, free)]
+    r = rng.normal(size=len(rows))
+    assert np.all(np.isfinite(gram(Jr)))
+    assert np.abs(gram(Jr) - Dr.T @ Dr).max() <= 1e-13 * np.abs(Dr.T @ Dr).max()
+    assert np.abs(rmatvec(Jr, r) - Dr.T @ r).max() <= 1e-13 * np.abs(Dr.T @ r).max()
+
+
 def test_levenberg_marquardt_takes_the_same_steps_with_blocks_as_dense():
     # A linear least-squares problem r(x) = J x - b with a block J: both forms of J reach
     # the same solution, the least-squares one on the selected rows and free columns.
