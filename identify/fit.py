@@ -373,6 +373,18 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     delays = np.array([sensors.is_delay(n) for n in fit], bool)
     lower[:P][delays], upper[:P][delays] = 0.0, sensors.MAX_DELAY_SAMPLES
 
+    # States a log sees only through the rest of the rover, other than its positions on the
+    # terrain (planar: an unlogged arm), are held at their guesses (the arm at the servo's
+    # pose) while the parameters first move, and released for least squares. Free from the
+    # start, the arm swung to absorb what the start values did not explain, and the fit
+    # stayed in that basin, K 0.3% low and mu 0.3% high (docs/design/identification.md).
+    pinned = np.zeros((S, N), bool)
+    for li, lg in enumerate(logs):
+        unseen_here = sorted(set(rover.identification.unseen_states(lg))
+                             - set(rover.identification.unmeasured_positions(lg)))
+        pinned[np.ix_(seg.log_index == li, unseen_here)] = True
+    free_pinned = np.setdiff1d(free_train, state_cols[pinned])
+
     def say(text):
         if stage is not None:
             stage(text)
@@ -382,6 +394,7 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     theta0 = problem.theta_of([init_sensors.get(n, 0.0) if sensors.is_sensor(n)
                                else problem.ref_values[i] for i, n in enumerate(fit)])
     say("segment states (parameters held)")
+    problem.held = held | pinned
     # No multi-start here: at start values far from the truth every segment fits poorly,
     # and which candidate is right is better told once the parameters have moved (step 3).
     first = initial_states(problem, theta0, seg.state_candidates, max_iter=_STATE_ITERATIONS,
@@ -434,10 +447,11 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     for k, (weight, iters) in enumerate(_CONTINUATION):
         problem.continuity_weight = weight
         say(f"continuation {k + 1}/{len(_CONTINUATION)} (robust, link weight {weight:g})")
-        result = solve(x_start, free_train, train_rows, min(iters, max_iter), robust=True)
+        result = solve(x_start, free_pinned, train_rows, min(iters, max_iter), robust=True)
         iterations += result.iterations
         history += result.history
         x_start = result.x
+    problem.held = held
 
     # 3. Restarts, then 4. plain least squares, in rounds. A training segment still far from
     # its samples is refitted from each of its candidate guesses with the current

@@ -47,8 +47,9 @@ class Identification:
     terrain that `log` does not measure; a fit takes the log to start at 0 in them (the
     terrain's frame) and ties them across the whole log (docs/design/identification.md).
     `unseen_states(log)`: the indices of the state components that `log` sees only through
-    the rest of the rover (neither they nor their rates are measured, nor pinned by other
-    channels); a fit of such a log starts its segments afresh at the fitted parameters.
+    the rest of the rover (a position and its rate, neither measured nor pinned by other
+    channels); a fit holds those that are not positions on the terrain at their guesses
+    while the parameters first move, and starts its segments afresh at the fitted ones.
     """
 
     state_size: int

@@ -1,10 +1,10 @@
-"""Three of the benchmark's hard cases (benchmarks/identify_hard_cases.py), each fitted from
+"""Four of the benchmark's hard cases (benchmarks/identify_hard_cases.py), each fitted from
 the preset by `rover-jax identify` and judged by the benchmark's own strict rule (every
 identifiable estimate within tolerance with the truth in its 95% interval, no tight interval
 on a parameter called not identifiable, no `converged` far above the noise): a spin-out
 without tyre forces and a log without a position, from seeds the benchmark's held-out runs
-do not use, and the wheels-and-struts log of an earlier run (12031) that showed the
-unlogged arm's mirror pose."""
+do not use, and two wheels-and-struts logs of earlier runs: 12031, which showed the
+unlogged arm's mirror pose, and 19027, where the arm swung."""
 
 from __future__ import annotations
 
@@ -60,4 +60,16 @@ def test_an_unlogged_arm_is_brought_back_from_its_mirror_pose(hard_cases, tmp_pa
     start of step 5 of identify/fit.py, at the fitted parameters, finds the arm again."""
     case = hard_cases.draw_case(12031)
     assert case["channels"] == "wheels and struts"
+    _assert_recovered(hard_cases, case, tmp_path)
+
+
+@pytest.mark.slow
+def test_an_unlogged_arm_held_at_its_pose_while_the_parameters_first_move(hard_cases,
+                                                                         tmp_path):
+    """Wheel speeds and struts only, noise stated: free from the first stage, the unlogged
+    arm swung to absorb what the preset left unexplained and the fit settled around it (K_F
+    and K_R 0.3% low at 6 std, mu 0.3% high, `adequate: false`). Held at the servo's pose
+    through the states-only fit and the continuation, it is released to the truth's basin."""
+    case = hard_cases.draw_case(19027)
+    assert case["channels"] == "wheels and struts" and case["metadata"]
     _assert_recovered(hard_cases, case, tmp_path)
