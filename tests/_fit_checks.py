@@ -20,3 +20,15 @@ def covariance_agrees(out: dict) -> None:
         expect = par[n]["std"] / (par[n]["value"] if log else 1.0)
         assert d[i] == pytest.approx(expect, rel=1e-9), n
     np.testing.assert_allclose(C / np.outer(d, d), out["correlation"]["matrix"], atol=2e-6)
+
+
+def joint_distance(out: dict, truth: dict) -> float:
+    """Squared Mahalanobis distance of `truth` from the fit `out` (its JSON) in the fit's own
+    covariance and space (log for a physical parameter, linear for an offset or a delay):
+    chi-square with one degree of freedom per parameter where the intervals are right."""
+    cov = out["covariance"]
+    C = np.array(cov["matrix"], float)
+    t = np.array([truth[n] if s == "linear" else np.log(truth[n])
+                  for n, s in zip(cov["names"], cov["space"])])
+    d = t - np.array(cov["mean"], float)
+    return float(d @ np.linalg.solve(C, d))

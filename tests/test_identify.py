@@ -135,8 +135,9 @@ def test_intervals_cover_the_truth_with_coloured_noise(logs):
 
 
 def test_flags_parameters_the_log_cannot_determine(logs):
-    """C_y (cornering stiffness) does not enter the planar model; mu is bounded only from
-    below on a log whose tyres never saturate (the first 2.4 s, before the burst)."""
+    """C_y (cornering stiffness) does not enter the planar model, and mu does not enter a
+    log whose tyres never saturate (the first 2.4 s, before the burst): below saturation
+    Dugoff's reduction is exactly 1, so the tractions do not depend on mu at all."""
     clean = logs["clean3"]
     keep = clean.t <= 2.4
     early = Log(columns={k: v[keep] for k, v in clean.columns.items()}, meta=clean.meta,
@@ -152,19 +153,17 @@ def test_flags_parameters_the_log_cannot_determine(logs):
     print("\n", u.statements)
     assert status == {"K_F": True, "C_y": False, "mu": False}
     out = res.as_json()["parameters"]
-    assert out["C_y"]["std"] is None and out["C_y"]["identifiable"] is False
-    # Tyres that never saturate bound mu from below only: the cost is flat above, which the
-    # check along its profile finds (a linearised interval at the flat's edge need not cover
-    # the truth); the interval is open above and covers it.
-    assert out["mu"]["identifiable"] is False
-    lo, hi = out["mu"]["ci95"]
-    assert hi is None and lo < TRUTH["mu"], out["mu"]
-    assert any(s.startswith("mu: not identifiable") and s.endswith("bound it above")
-               for s in u.statements), u.statements
+    for name in ("C_y", "mu"):
+        assert out[name]["std"] is None and out[name]["identifiable"] is False, out[name]
+        assert out[name]["value"] == pytest.approx(TRUTH[name] if name == "mu" else
+                                                   res.start[res.names.index(name)])
+        assert any(s.startswith(f"{name}: not identifiable - the data carry no information")
+                   for s in u.statements), u.statements
     assert out["K_F"]["std"] < 0.05 * out["K_F"]["value"]
+    assert abs(out["K_F"]["value"] / TRUTH["K_F"] - 1) < 0.01
     # The printed report says so too.
     row = next(line for line in table(res).splitlines() if line.startswith("mu "))
-    assert row.split("[", 1)[1].split("]", 1)[0].endswith(", open"), row
+    assert "not identifiable" in row and row.endswith("(!)"), row
 
 
 def _bad_logs(tmp_path, good: Log):

@@ -8,7 +8,8 @@ import json
 
 import numpy as np
 import pytest
-from _fit_checks import covariance_agrees
+from _fit_checks import covariance_agrees, joint_distance
+from scipy.stats import chi2
 
 from rover_jax.cli import main
 from rover_jax.logs import read_log, write_log
@@ -78,10 +79,10 @@ def test_a_field_log_is_identified_with_the_gyro_bias_and_latency(field_log, tmp
         assert abs(par[n]["value"] / TRUTH[n] - 1) < tol, (n, par[n])
     assert abs(par["offset:pitch_rate"]["value"] - OFFSET) < 0.003
     truth = {**TRUTH, "offset:pitch_rate": OFFSET, "delay:pitch_rate": DELAY}
-    for n, v in truth.items():
-        lo, hi = par[n]["ci95"]
-        assert lo <= v <= hi, (n, par[n])
-        assert par[n]["identifiable"], n
+    assert all(par[n]["identifiable"] for n in truth)
+    # The truth inside the fit's joint 95% region: eight calibrated 95% intervals all cover
+    # a single log's truth in only 66% of logs (this one's C_F lies at 1.97 std).
+    assert joint_distance(out, truth) < chi2.ppf(0.95, len(truth)), par
     assert not out["noise_known"]  # weighed by the noise read off the samples
     assert out["adequate"] and out["converged"], out["warnings"]
     # The bias and a physical parameter are estimated together: their correlation is there.
