@@ -30,8 +30,6 @@ class SegmentJacobian:
 
     def __init__(self, data_p, data_s, link_p, link_from, link_to, link_seg, link_next,
                  rows=None, free=None):
-        self.data_p, self.data_s = data_p, data_s
-        self.link_p, self.link_from, self.link_to = link_p, link_from, link_to
         self.link_seg, self.link_next = np.asarray(link_seg), np.asarray(link_next)
         self.S, self.R, self.P = data_p.shape
         self.N = data_s.shape[2]
@@ -40,6 +38,19 @@ class SegmentJacobian:
         self.n_cols = self.P + self.N * self.S
         self.rows = None if rows is None else np.asarray(rows)
         self.free = np.arange(self.n_cols) if free is None else np.asarray(free)
+        if self.rows is not None:
+            # The rows left out are set to zero (a copy), not multiplied by it: a held-out
+            # segment's rollout may have overflowed at a trial point far off, and NaN * 0
+            # would carry its NaNs into the normal equations of the rows selected.
+            kept = np.zeros(self.n_rows, bool)
+            kept[self.rows] = True
+            data = kept[:self.S * self.R].reshape(self.S, self.R, 1)
+            link = kept[self.S * self.R:].reshape(self.K, self.N)
+            data_p, data_s = np.where(data, data_p, 0.0), np.where(data, data_s, 0.0)
+            link_p, link_from = (np.where(link[..., None], b, 0.0) for b in (link_p, link_from))
+            link_to = np.where(link, link_to, 0.0)
+        self.data_p, self.data_s = data_p, data_s
+        self.link_p, self.link_from, self.link_to = link_p, link_from, link_to
 
     @property
     def shape(self):
@@ -63,26 +74,8 @@ class SegmentJacobian:
         """The rows `rows` (None: all) and columns `free` of this J."""
         if self.rows is not None or len(self.free) != self.n_cols:
             raise ValueError("restrict applies to the unrestricted Jacobian")
-        blocks = (self.data_p, self.data_s, self.link_p, self.link_from, self.link_to)
-        if rows is not None:
-            # The rows left out are set to zero, not multiplied by it: a held-out segment's
-            # rollout may have overflowed at a trial point far off, and NaN * 0 would carry
-            # its NaNs into the normal equations of the rows selected.
-            kept = np.zeros(self.n_rows, bool)
-            kept[np.asarray(rows)] = True
-            data = kept[:self.S * self.R].reshape(self.S, self.R, 1)
-            link = kept[self.S * self.R:].reshape(self.K, self.N)
-            blocks = tuple(np.where(m, b, 0.0) for m, b in
-                           zip((data, data, link[..., None], link[..., None], link), blocks))
-        return SegmentJacobian(*blocks, self.link_seg, self.link_next, rows, free)
-
-    def _row_weights(self):
-        """0/1 weight of every row of the full J: whether it is among the selected rows."""
-        if self.rows is None:
-            return np.ones(self.n_rows)
-        m = np.zeros(self.n_rows)
-        m[self.rows] = 1.0
-        return m
+        return SegmentJacobian(self.data_p, self.data_s, self.link_p, self.link_from,
+                               self.link_to, self.link_seg, self.link_next, rows, free)
 
     def _full_rows(self, r):
         if self.rows is None:
@@ -93,12 +86,10 @@ class SegmentJacobian:
 
     def gram(self) -> np.ndarray:
         """J^T J over the selected rows and free columns."""
-        S, R, P, N = self.S, self.R, self.P, self.N
-        m = self._row_weights()
-        md = m[:S * R].reshape(S, R, 1)
-        ml = m[S * R:].reshape(self.K, N)
-        dp, ds = self.data_p * md, self.data_s * md
-        lp, lf, lt = self.link_p * ml[..., None], self.link_from * ml[..., None], self.link_to * ml
+        S, P, N = self.S, self.P, self.N
+        # The rows left out are zero in the blocks (the constructor), so every row counts.
+        dp, ds = self.data_p, self.data_s
+        lp, lf, lt = self.link_p, self.link_from, self.link_to
         A = np.zeros((self.n_cols, self.n_cols))
         A[:P, :P] = (np.einsum("srp,srq->pq", dp, self.data_p)
                      + np.einsum("knp,knq->pq", lp, self.link_p))

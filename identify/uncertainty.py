@@ -171,9 +171,8 @@ def check_profiles(unc: Uncertainty, J, residual: np.ndarray, cost) -> Uncertain
     minimum tilts the two sides alike, which is the optimiser's verdict, not the data's),
     is held against the rise the quadratic model predicts (PROFILE_STEP^2 times the
     covariance's scale). A cost that rises by less than PROFILE_FLAT of that on one side is
-    flat there: a tyre that never saturates bounds mu from below and not above (the
-    estimate then wanders along the flat to its edge, where the curvature of the first
-    saturation makes a tight interval that need not cover the truth). Such a parameter is
+    flat there (the estimate can wander along the flat to its edge, where the curvature
+    makes a tight interval that need not cover the truth). Such a parameter is
     reported as not identifiable, with the side the data leave open and that side of its
     interval unbounded (docs/design/identification.md)."""
     P = len(unc.names)

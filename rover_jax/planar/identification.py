@@ -129,12 +129,9 @@ def unseen_states(log) -> tuple[int, ...]:
     # The struts pin the chassis's height and pitch to the terrain under the wheels, but
     # neither where along it the rover is nor the arm's angle; the wheel speeds give the
     # forward speed, not the arm's rate.
-    out = ()
-    for q, rate in (("x", "vx"), ("arm", "arm_rate")):
-        if q not in log.columns and rate not in log.columns:
-            out += (STATE_NAMES.index(q),) if q == "x" else (STATE_NAMES.index(q),
-                                                             STATE_NAMES.index(rate))
-    return out
+    unseen = (("x", "vx"), ("x",)), (("arm", "arm_rate"), ("arm", "arm_rate"))
+    return tuple(STATE_NAMES.index(c) for (q, rate), states in unseen
+                 if q not in log.columns and rate not in log.columns for c in states)
 
 
 def identification(rollout) -> Identification:
