@@ -379,11 +379,15 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     # start, the arm swung to absorb what the start values did not explain, and the fit
     # stayed in that basin, K 0.3% low and mu 0.3% high (docs/design/identification.md).
     pinned = np.zeros((S, N), bool)
+    unseen_logs = []
     for li, lg in enumerate(logs):
         unseen_here = sorted(set(rover.identification.unseen_states(lg))
                              - set(rover.identification.unmeasured_positions(lg)))
         pinned[np.ix_(seg.log_index == li, unseen_here)] = True
+        if rover.identification.unseen_states(lg):
+            unseen_logs.append(li)
     free_pinned = np.setdiff1d(free_train, state_cols[pinned])
+    unseen_segments = np.nonzero(np.isin(seg.log_index, unseen_logs))[0]
 
     def say(text):
         if stage is not None:
@@ -400,7 +404,18 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     first = initial_states(problem, theta0, seg.state_candidates, max_iter=_STATE_ITERATIONS,
                            huber_k=_HUBER_K, restart_rms=np.inf)
     iterations, state_evaluations = 0, first.iterations
-    x0 = np.concatenate([theta0, first.states.ravel()])
+    # On a log that leaves a state unseen, a segment the guesses leave far from its samples
+    # starts again where the start values carry the segment before it, kept where they then
+    # explain it: once both wheels of a log without a position spin out, the guessed X runs
+    # metres ahead, and a fit started at the true parameters left them to absorb those
+    # segments. At start values far off, the carry fits no better than the guesses and is
+    # not kept (docs/design/identification.md).
+    states0, _, n_eval, _ = chain_from_previous(problem, theta0, first.states, first.rms,
+                                                unseen_segments, _RESTART_RMS,
+                                                _RESTART_ITERATIONS, _HUBER_K,
+                                                accept=_RESTART_RMS)
+    state_evaluations += n_eval
+    x0 = np.concatenate([theta0, states0.ravel()])
 
     def rj(x):
         return problem.residual_and_blocks(x[:P], x[P:].reshape(S, N))
@@ -525,7 +540,7 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     reference = (dict(zip(channels, map(float, sigma))) if noise_known else sample_noise)
     # A state the logs see only through the rest of the rover can sit in a wrong basin at
     # residuals equal to the noise (the parameters absorb it): such logs always take it.
-    unseen = any(rover.identification.unseen_states(lg) for lg in logs)
+    unseen = bool(unseen_logs)
     fresh_kept = False
     for _ in range(_FRESH_ROUNDS):
         if not (unseen or _unexplained(problem, result.x, seg.mask & ~validation[:, None, None],
@@ -534,6 +549,10 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
         theta = result.x[:P]
         train = np.nonzero(~validation)[0]
         say("fresh segment states (fitted parameters held)")
+        # The pinned states from their guesses again, and held until the last least squares,
+        # as in steps 1-2: a states-only solve flings a state the data hardly see (an
+        # unlogged arm) into its mirror basin, where the struts see nearly the same loads.
+        problem.held = held | pinned
         fresh = initial_states(problem, theta, seg.state_candidates, train, _STATE_ITERATIONS,
                                huber_k=_HUBER_K, restart_rms=_RESTART_RMS,
                                states=result.x[P:].reshape(S, N))
@@ -544,8 +563,9 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
         weight, iters = _CONTINUATION[-1]
         problem.continuity_weight = weight
         say("fresh start: robust stage")
-        robust = solve(np.concatenate([theta, states.ravel()]), free_train, train_rows,
+        robust = solve(np.concatenate([theta, states.ravel()]), free_pinned, train_rows,
                        min(iters, max_iter), robust=True)
+        problem.held = held
         say("fresh start: least squares")
         trial = solve(robust.x, free_train, train_rows, max_iter)
         iterations += robust.iterations + trial.iterations

@@ -207,15 +207,18 @@ def initial_states(problem, theta, candidates: np.ndarray, segments=None, max_it
 
 
 def chain_from_previous(problem, theta, states, rms, segments, threshold: float,
-                        max_iter: int = 10, huber_k: float | None = None):
+                        max_iter: int = 10, huber_k: float | None = None,
+                        accept: float = np.inf):
     """Each of `segments` (in time order) still above `threshold` [noise std] refitted once
     more, started at the end state the model `theta` carries the segment before it (of the
     same log) to. Its place on the terrain and its wheels' spin then come from the model
     rolled on from a segment that fits, not from the measurements alone: what a log without
-    a position needs after a stretch the guesses cannot place. Returns the states, their
-    RMS (both updated where the chained start fits better), the number of Jacobian
-    evaluations and the segments changed. The end states are rolled out again only after a
-    change."""
+    a position needs after a stretch the guesses cannot place. A chained start is kept where
+    it fits better; given a finite `accept` [noise std], only below it and only after a
+    segment below it (a carry from a segment the model does not explain is no guide).
+    Returns the states, their RMS (both updated where a chained start is kept), the number
+    of Jacobian evaluations and the segments changed. The end states are rolled out again
+    only after a change."""
     states = np.array(states, dtype=float)
     rms = np.array(rms, dtype=float)
     log_index = problem.seg.log_index
@@ -224,13 +227,15 @@ def chain_from_previous(problem, theta, states, rms, segments, threshold: float,
         prev = v - 1
         if prev < 0 or log_index[prev] != log_index[v] or not rms[v] > threshold:
             continue
+        if np.isfinite(accept) and not rms[prev] <= accept:
+            continue
         if end is None:
             end = problem.predictions(theta, states)[1]
         trial = states.copy()
         trial[v] = np.where(problem.held[v], states[v], end[prev])
         out = fit_segment_states(problem, theta, trial, [v], max_iter, huber_k)
         evaluations += out.iterations
-        if out.rms[v] < rms[v]:
+        if out.rms[v] < min(rms[v], accept):
             states[v], rms[v] = out.states[v], out.rms[v]
             changed.append(v)
             end = None

@@ -1,10 +1,11 @@
-"""Four of the benchmark's hard cases (benchmarks/identify_hard_cases.py), each fitted from
-the preset by `rover-jax identify` and judged by the benchmark's own strict rule (every
-identifiable estimate within tolerance with the truth in its 95% interval, no tight interval
-on a parameter called not identifiable, no `converged` far above the noise): a spin-out
-without tyre forces and a log without a position, from seeds the benchmark's held-out runs
-do not use, and two wheels-and-struts logs of earlier runs: 12031, which showed the
-unlogged arm's mirror pose, and 19027, where the arm swung."""
+"""Five of the benchmark's hard cases (benchmarks/identify_hard_cases.py), each fitted by
+`rover-jax identify`: a spin-out without tyre forces and a log without a position, from
+seeds the benchmark's held-out runs do not use, fitted from the preset and judged by the
+benchmark's own strict rule (every identifiable estimate within tolerance with the truth in
+its 95% interval, no tight interval on a parameter called not identifiable, no `converged`
+far above the noise); two wheels-and-struts logs of earlier runs, 12031, which showed the
+unlogged arm's mirror pose, and 19027, where the arm swung, judged the same way; and one,
+20020, whose wheels both spin out, started at the truth, which must stay there."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from rover_jax.cli import main
@@ -73,3 +75,27 @@ def test_an_unlogged_arm_held_at_its_pose_while_the_parameters_first_move(hard_c
     case = hard_cases.draw_case(19027)
     assert case["channels"] == "wheels and struts" and case["metadata"]
     _assert_recovered(hard_cases, case, tmp_path)
+
+
+@pytest.mark.slow
+def test_a_wheels_and_struts_log_started_at_the_truth_stays_there(hard_cases, tmp_path):
+    """Wheel speeds and struts only, both wheels spinning out from 3 s: the X guessed from
+    the slower wheel runs 2.4 m ahead in every later segment. Started at the true parameters,
+    the fit left them to absorb those segments (C_x 4900% off, residuals 6-10x the noise)
+    until a segment the guesses leave far off is carried on from the one before it at the
+    start values. The cost at the truth is the noise level."""
+    case = hard_cases.draw_case(20020)
+    assert case["channels"] == "wheels and struts" and case["metadata"]
+    path, terrain = hard_cases.make_log(case, str(tmp_path))
+    out = tmp_path / "fit.json"
+    init = ",".join(f"{k}={v!r}" for k, v in case["truth"].items())
+    assert main(["identify", path, "--terrain", terrain, "--init", init, "--json", str(out),
+                 "--no-plots", "--quiet"]) == 0
+    fit = json.loads(out.read_text())
+    z = {k: np.log(p["value"] / case["truth"][k]) / (p["std"] / p["value"])
+         for k, p in fit["parameters"].items()}
+    print("\nerrors in std", {k: f"{v:+.2f}" for k, v in z.items()}, fit["warnings"])
+    assert all(p["identifiable"] for p in fit["parameters"].values())
+    assert max(abs(v) for v in z.values()) < 3.5, z
+    assert all(0.9 < r < 1.1 for r in fit["level_ratio"].values()), fit["level_ratio"]
+    assert fit["adequate"] and fit["converged"], fit["warnings"]
