@@ -381,11 +381,11 @@ def fit_logs(logs: list[Log], fit: tuple[str, ...] | None = None, preset: str = 
     pinned = np.zeros((S, N), bool)
     unseen_logs = []
     for li, lg in enumerate(logs):
-        unseen_here = sorted(set(rover.identification.unseen_states(lg))
-                             - set(rover.identification.unmeasured_positions(lg)))
-        pinned[np.ix_(seg.log_index == li, unseen_here)] = True
-        if rover.identification.unseen_states(lg):
+        unseen_here = set(rover.identification.unseen_states(lg))
+        if unseen_here:
             unseen_logs.append(li)
+        unseen_here -= set(rover.identification.unmeasured_positions(lg))
+        pinned[np.ix_(seg.log_index == li, sorted(unseen_here))] = True
     free_pinned = np.setdiff1d(free_train, state_cols[pinned])
     unseen_segments = np.nonzero(np.isin(seg.log_index, unseen_logs))[0]
 

@@ -91,16 +91,15 @@ class SegmentJacobian:
         dp, ds = self.data_p, self.data_s
         lp, lf, lt = self.link_p, self.link_from, self.link_to
         A = np.zeros((self.n_cols, self.n_cols))
-        A[:P, :P] = (np.einsum("srp,srq->pq", dp, self.data_p)
-                     + np.einsum("knp,knq->pq", lp, self.link_p))
-        ps = np.einsum("srp,srn->spn", dp, self.data_s)  # (S, P, N)
-        ss = np.einsum("srn,srm->snm", ds, self.data_s)  # (S, N, N)
+        A[:P, :P] = np.einsum("srp,srq->pq", dp, dp) + np.einsum("knp,knq->pq", lp, lp)
+        ps = np.einsum("srp,srn->spn", dp, ds)  # (S, P, N)
+        ss = np.einsum("srn,srm->snm", ds, ds)  # (S, N, N)
         for k, (j, n) in enumerate(zip(self.link_seg, self.link_next)):
-            ps[j] += lp[k].T @ self.link_from[k]
-            ps[n] += lp[k].T * self.link_to[k]
-            ss[j] += lf[k].T @ self.link_from[k]
-            ss[n] += np.diag(lt[k] * self.link_to[k])
-            cross = lf[k].T * self.link_to[k]  # (N over j) x (N over n)
+            ps[j] += lp[k].T @ lf[k]
+            ps[n] += lp[k].T * lt[k]
+            ss[j] += lf[k].T @ lf[k]
+            ss[n] += np.diag(lt[k] * lt[k])
+            cross = lf[k].T * lt[k]  # (N over j) x (N over n)
             cj, cn = P + N * j, P + N * n
             A[cj:cj + N, cn:cn + N] += cross
             A[cn:cn + N, cj:cj + N] += cross.T
